@@ -1,0 +1,13 @@
+"""The one list of modules whose import registers something with LeRobot."""
+
+import importlib
+
+REGISTERING_MODULES = (
+    "lerobot_flowpolicies.envs.configs",
+    "lerobot_flowpolicies.envs.processor_env3d",
+)
+
+
+def register_all() -> None:
+    for name in REGISTERING_MODULES:
+        importlib.import_module(name)

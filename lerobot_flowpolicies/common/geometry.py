@@ -1,0 +1,299 @@
+"""Shared 3D geometry: depth -> world points, fusion, cropping and point sampling.
+
+One implementation serves the envs, the recorder and the policies' processors, so a point cloud
+built while recording is bit-for-bit the one a processor step would build from the same depth.
+
+Conventions (OpenCV): camera x right, y down, z forward; intrinsics K (3x3); extrinsics are
+world-from-camera 4x4 matrices; depth is metric (metres) along the camera z axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+Tensor = torch.Tensor
+
+# A depth is "background" when it reaches this fraction of the far plane (MuJoCo writes zfar there).
+BACKGROUND_FRACTION = 0.99
+
+
+def _as_tensor(x, dtype=torch.float32, device=None) -> Tensor:
+    if isinstance(x, Tensor):
+        return x.to(dtype=dtype, device=device) if device is not None else x.to(dtype=dtype)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor]:
+    """Pixel-centre coordinates (u along width, v along height), each (H, W)."""
+    v, u = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    return u, v
+
+
+def depth_to_camera_points(depth: Tensor, intrinsics: Tensor) -> Tensor:
+    """Unproject metric depth (..., H, W) with K (..., 3, 3) to camera-frame points (..., H, W, 3)."""
+    height, width = depth.shape[-2:]
+    u, v = pixel_grid(height, width, device=depth.device, dtype=depth.dtype)
+    fx = intrinsics[..., 0, 0, None, None]
+    fy = intrinsics[..., 1, 1, None, None]
+    cx = intrinsics[..., 0, 2, None, None]
+    cy = intrinsics[..., 1, 2, None, None]
+    x = (u - cx) / fx * depth
+    y = (v - cy) / fy * depth
+    return torch.stack([x, y, depth], dim=-1)
+
+
+def transform_points(points: Tensor, transform: Tensor) -> Tensor:
+    """Apply 4x4 transforms (..., 4, 4) to points (..., P, 3) (any middle dims flattened by caller)."""
+    rotation = transform[..., :3, :3]
+    translation = transform[..., :3, 3]
+    return torch.einsum("...ij,...pj->...pi", rotation, points) + translation[..., None, :]
+
+
+def depth_to_world_points(
+    depth: Tensor, intrinsics: Tensor, extrinsics: Tensor, zfar: float | Tensor | None = None,
+    min_depth: float = 1e-6,
+) -> tuple[Tensor, Tensor]:
+    """World-frame points (..., H*W, 3) and a validity mask (..., H*W) for a batch of depth images.
+
+    Invalid = non-finite, below ``min_depth`` or background (>= 0.99 * zfar when zfar is given).
+    """
+    depth = _as_tensor(depth, device=None)
+    intrinsics = _as_tensor(intrinsics, device=depth.device)
+    extrinsics = _as_tensor(extrinsics, device=depth.device)
+    if depth.shape[-1] == 1 and depth.dim() >= 3 and depth.shape[-2] != 1:
+        depth = depth[..., 0]  # (..., H, W, 1) -> (..., H, W)
+    cam = depth_to_camera_points(torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0), intrinsics)
+    flat = cam.flatten(-3, -2)
+    world = transform_points(flat, extrinsics)
+    d = depth.flatten(-2)
+    valid = torch.isfinite(d) & (d > min_depth)
+    if zfar is not None:
+        zfar_t = _as_tensor(zfar, device=depth.device)
+        valid &= d < BACKGROUND_FRACTION * zfar_t.reshape(zfar_t.shape + (1,) * (d.dim() - zfar_t.dim()))
+    return world, valid
+
+
+def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
+    """Project world points (..., P, 3) to pixels (..., P, 2) (u, v) and camera depth (..., P)."""
+    camera_from_world = torch.linalg.inv(extrinsics)
+    cam = transform_points(points, camera_from_world)
+    z = cam[..., 2]
+    safe_z = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
+    uv_h = torch.einsum("...ij,...pj->...pi", intrinsics, cam / safe_z[..., None])
+    return uv_h[..., :2], z
+
+
+def crop_mask(points: Tensor, bounds_min: Sequence[float] | Tensor, bounds_max: Sequence[float] | Tensor) -> Tensor:
+    """True where a point lies inside the axis-aligned workspace box (inclusive)."""
+    lo = _as_tensor(bounds_min, dtype=points.dtype, device=points.device)
+    hi = _as_tensor(bounds_max, dtype=points.dtype, device=points.device)
+    return ((points >= lo) & (points <= hi)).all(dim=-1)
+
+
+def farthest_point_sampling(
+    points: Tensor, num_samples: int, valid: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Deterministic batched FPS over (B, P, D) points (distance on the first 3 dims).
+
+    Starts from the first valid point, so the same input always gives the same output.
+    Returns indices (B, num_samples) into ``points`` and a mask (B, num_samples) of real samples.
+    Padding rule: when a cloud has fewer than ``num_samples`` valid points, every valid point is
+    taken once and the remaining slots repeat the first selected point with mask False; a cloud with
+    no valid point yields index 0 everywhere and an all-False mask.
+    """
+    if points.dim() != 3:
+        raise ValueError(f"farthest_point_sampling expects (B, P, D) points, got shape {tuple(points.shape)}")
+    batch, num_points, _ = points.shape
+    device = points.device
+    if valid is None:
+        valid = torch.ones(batch, num_points, dtype=torch.bool, device=device)
+    n_valid = valid.sum(dim=1)
+    sample_mask = torch.arange(num_samples, device=device)[None, :] < n_valid[:, None]
+    if num_points == 0 or int(n_valid.max()) == 0:
+        return torch.zeros(batch, num_samples, dtype=torch.long, device=device), sample_mask
+    # Compact valid points to the front (stable order) so the loop only touches real points.
+    order = torch.sort((~valid).to(torch.int8), dim=1, stable=True).indices[:, : int(n_valid.max())]
+    compact_valid = torch.gather(valid, 1, order)
+    coords = torch.gather(points[..., :3].float(), 1, order[..., None].expand(-1, -1, 3)).transpose(1, 2).contiguous()
+    local = _fps_loop(coords, compact_valid, num_samples)
+    indices = torch.gather(order, 1, local)
+    indices = torch.where(sample_mask, indices, indices[:, :1].expand_as(indices))
+    return indices, sample_mask
+
+
+def _fps_loop(coords: Tensor, valid: Tensor, num_samples: int) -> Tensor:
+    """FPS on (B, 3, P) coordinates; per-axis in-place updates are ~2x faster than (B, P, 3) on CPU."""
+    batch, _, num_points = coords.shape
+    device = coords.device
+    batch_idx = torch.arange(batch, device=device)
+    indices = torch.zeros(batch, num_samples, dtype=torch.long, device=device)
+    # invalid points start at -1 so they are never chosen while a valid one remains
+    min_dist = torch.where(valid, torch.tensor(float("inf"), device=device), torch.tensor(-1.0, device=device))
+    diff = torch.empty(batch, num_points, device=device)
+    dist = torch.empty(batch, num_points, device=device)
+    current = torch.zeros(batch, dtype=torch.long, device=device)
+    for i in range(num_samples):
+        indices[:, i] = current
+        chosen = coords[batch_idx, :, current]  # (B, 3)
+        torch.sub(coords[:, 0], chosen[:, 0:1], out=diff)
+        torch.mul(diff, diff, out=dist)
+        torch.sub(coords[:, 1], chosen[:, 1:2], out=diff)
+        dist.addcmul_(diff, diff)
+        torch.sub(coords[:, 2], chosen[:, 2:3], out=diff)
+        dist.addcmul_(diff, diff)
+        dist.masked_fill_(~valid, -1.0)
+        torch.minimum(min_dist, dist, out=min_dist)
+        current = min_dist.argmax(dim=1)
+    return indices
+
+
+def random_sampling(
+    points: Tensor, num_samples: int, valid: Tensor | None = None, generator: torch.Generator | None = None
+) -> tuple[Tensor, Tensor]:
+    """Uniform random subset of valid points, same padding rule as :func:`farthest_point_sampling`."""
+    batch, num_points, _ = points.shape
+    if valid is None:
+        valid = torch.ones(batch, num_points, dtype=torch.bool, device=points.device)
+    scores = torch.rand(batch, num_points, generator=generator, device=points.device if generator is None else generator.device)
+    scores = torch.where(valid, scores.to(points.device), torch.full_like(scores.to(points.device), -1.0))
+    order = torch.argsort(scores, dim=1, descending=True)
+    if num_points < num_samples:
+        order = torch.cat([order, order[:, :1].expand(batch, num_samples - num_points)], dim=1)
+    indices = order[:, :num_samples]
+    n_valid = valid.sum(dim=1)
+    sample_mask = torch.arange(num_samples, device=points.device)[None, :] < n_valid[:, None]
+    indices = torch.where(sample_mask, indices, indices[:, :1].expand_as(indices))
+    return indices, sample_mask
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Keep one point (the first seen) per occupied voxel of an (P, D) array; order preserved."""
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+    if len(points) == 0:
+        return points
+    keys = np.floor(points[:, :3] / voxel_size).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def gather_points(points: Tensor, indices: Tensor) -> Tensor:
+    """points (B, P, D), indices (B, S) -> (B, S, D)."""
+    return torch.gather(points, 1, indices[..., None].expand(-1, -1, points.shape[-1]))
+
+
+def build_point_cloud(
+    depths: Sequence[Tensor] | Tensor,
+    intrinsics: Sequence[Tensor] | Tensor,
+    extrinsics: Sequence[Tensor] | Tensor,
+    num_points: int,
+    colors: Sequence[Tensor] | Tensor | None = None,
+    bounds_min: Sequence[float] | None = None,
+    bounds_max: Sequence[float] | None = None,
+    zfar: float | None = None,
+    sampling: str = "fps",
+    voxel_size: float | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Fuse cameras into one cropped, sampled world point cloud.
+
+    Each camera c gives depth (B, H, W), K (B, 3, 3), world-from-camera (B, 4, 4) and optionally
+    RGB (B, H, W, 3) in [0, 1]. Returns (B, num_points, 3 or 6) and a (B, num_points) mask of real
+    points (padding rule of :func:`farthest_point_sampling`).
+    """
+    if isinstance(depths, Tensor) or isinstance(depths, np.ndarray):
+        depths, intrinsics, extrinsics = [depths], [intrinsics], [extrinsics]
+        colors = None if colors is None else [colors]
+    all_pts, all_valid = [], []
+    for cam_index, (depth, k, ext) in enumerate(zip(depths, intrinsics, extrinsics, strict=True)):
+        pts, valid = depth_to_world_points(depth, k, ext, zfar=zfar)
+        if colors is not None:
+            rgb = _as_tensor(colors[cam_index], device=pts.device)
+            if rgb.shape[-1] != 3 and rgb.shape[-3] == 3:  # CHW -> HWC
+                rgb = rgb.movedim(-3, -1)
+            pts = torch.cat([pts, rgb.flatten(-3, -2)], dim=-1)
+        all_pts.append(pts)
+        all_valid.append(valid)
+    pts = torch.cat(all_pts, dim=-2)
+    valid = torch.cat(all_valid, dim=-1)
+    if bounds_min is not None and bounds_max is not None:
+        valid &= crop_mask(pts[..., :3], bounds_min, bounds_max)
+    if voxel_size:
+        pts, valid = _voxel_select(pts, valid, voxel_size)
+    if sampling == "fps":
+        idx, mask = farthest_point_sampling(pts, num_points, valid)
+    elif sampling == "random":
+        idx, mask = random_sampling(pts, num_points, valid, generator=generator)
+    else:
+        raise ValueError(f"sampling must be 'fps' or 'random', got {sampling!r}")
+    return gather_points(pts, idx), mask
+
+
+def _voxel_select(points: Tensor, valid: Tensor, voxel_size: float) -> tuple[Tensor, Tensor]:
+    """Mark all but one valid point per voxel invalid (keeps shapes static for batching)."""
+    keep = torch.zeros_like(valid)
+    for b in range(points.shape[0]):
+        vb = valid[b].nonzero(as_tuple=True)[0]
+        if len(vb) == 0:
+            continue
+        keys = torch.floor(points[b, vb, :3] / voxel_size).long()
+        _, inverse = torch.unique(keys, dim=0, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), len(vb), dtype=torch.long, device=points.device)
+        first.scatter_reduce_(0, inverse, torch.arange(len(vb), device=points.device), reduce="amin")
+        keep[b, vb[first]] = True
+    return points, keep
+
+
+def point_cloud_numpy(
+    depths: Sequence[np.ndarray],
+    intrinsics: Sequence[np.ndarray],
+    extrinsics: Sequence[np.ndarray],
+    num_points: int,
+    colors: Sequence[np.ndarray] | None = None,
+    bounds_min: Sequence[float] | None = None,
+    bounds_max: Sequence[float] | None = None,
+    zfar: float | None = None,
+    sampling: str = "fps",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy entry point for envs: unbatched cameras in, (num_points, 3|6) float32 + mask out."""
+    to_b = lambda arrs: None if arrs is None else [torch.as_tensor(np.asarray(a, dtype=np.float32))[None] for a in arrs]  # noqa: E731
+    pts, mask = build_point_cloud(
+        to_b(depths), to_b(intrinsics), to_b(extrinsics), num_points, colors=to_b(colors),
+        bounds_min=bounds_min, bounds_max=bounds_max, zfar=zfar, sampling=sampling,
+    )
+    return pts[0].numpy().astype(np.float32), mask[0].numpy()
+
+
+def rotation_matrix_to_6d(rotation: Tensor) -> Tensor:
+    """First two columns of R (..., 3, 3) -> (..., 6): the continuous 6D rotation representation."""
+    return torch.cat([rotation[..., :, 0], rotation[..., :, 1]], dim=-1)
+
+
+def rotation_6d_to_matrix(rot6d: Tensor) -> Tensor:
+    """Gram-Schmidt of (..., 6) -> (..., 3, 3)."""
+    a1, a2 = rot6d[..., :3], rot6d[..., 3:6]
+    b1 = torch.nn.functional.normalize(a1, dim=-1)
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def quaternion_to_matrix(quat_wxyz: Tensor) -> Tensor:
+    """(..., 4) unit quaternions (w, x, y, z, MuJoCo order) -> (..., 3, 3)."""
+    q = torch.nn.functional.normalize(quat_wxyz, dim=-1)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(q.shape[:-1] + (3, 3))

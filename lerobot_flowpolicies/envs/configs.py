@@ -1,0 +1,132 @@
+"""`--env.type=metaworld_3d` (and the shared base of our 3D env configs). Light to import: no simulator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.processor import PolicyProcessorPipeline
+
+from lerobot_flowpolicies.common import keys
+
+
+@dataclass
+class Env3DConfig(EnvConfig):
+    """What every 3D env emits: RGB + metric depth + calibration per camera, a point cloud, ee pose."""
+
+    cameras: list[str] = field(default_factory=list)
+    image_height: int = 128
+    image_width: int = 128
+    num_points: int = 1024
+    episode_length: int = 200
+    # Unit of `observation.images.<cam>_depth` handed to the policy; must match the training
+    # dataset's `--dataset.depth_output_unit` (LeRobot's default is millimetres).
+    depth_unit: str = "mm"
+
+    state_dim: int = 0
+    action_dim: int = 0
+    ee_pose_dim: int = 0
+
+    def _build_features(self):
+        h, w = self.image_height, self.image_width
+        self.features = {
+            keys.ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(self.state_dim,)),
+            "point_cloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 6)),
+            "ee_pose": PolicyFeature(type=FeatureType.STATE, shape=(self.ee_pose_dim,)),
+        }
+        self.features_map = {
+            keys.ACTION: keys.ACTION,
+            "agent_pos": keys.OBS_STATE,
+            "point_cloud": keys.OBS_POINT_CLOUD,
+            "ee_pose": keys.OBS_EE_POSE,
+        }
+        for cam in self.cameras:
+            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
+            self.features_map[f"pixels/{cam}"] = keys.rgb_key(cam)
+            self.features[f"depth/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
+            self.features_map[f"depth/{cam}"] = keys.depth_key(cam)
+            self.features[f"intrinsics/{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))
+            self.features_map[f"intrinsics/{cam}"] = keys.intrinsics_key(cam)
+            self.features[f"extrinsics/{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
+            self.features_map[f"extrinsics/{cam}"] = keys.extrinsics_key(cam)
+
+    def get_env_processors(self):
+        from lerobot_flowpolicies.envs.processor_env3d import Env3DObservationStep
+
+        return (
+            PolicyProcessorPipeline(steps=[Env3DObservationStep(cameras=list(self.cameras), depth_unit=self.depth_unit)]),
+            PolicyProcessorPipeline(steps=[]),
+        )
+
+    def _vector_env(self, factories, n_envs: int, use_async_envs: bool):
+        if use_async_envs and n_envs > 1:
+            return gym.vector.AsyncVectorEnv(factories, context="forkserver")
+        return gym.vector.SyncVectorEnv(factories)
+
+
+@EnvConfig.register_subclass("metaworld_3d")
+@dataclass
+class MetaWorld3DEnvConfig(Env3DConfig):
+    """Meta-World v3 with RGB-D and point clouds. `task` is a task name, a comma list or a difficulty group."""
+
+    task: str | None = "drawer-open-v3"
+    fps: int = 80
+    cameras: list[str] = field(default_factory=lambda: ["corner2"])
+    # Workspace crop in world metres: the table top without the retaining wall, up to the arm's reach.
+    point_cloud_bounds_min: list[float] = field(default_factory=lambda: [-0.55, 0.3, 0.005])
+    point_cloud_bounds_max: list[float] = field(default_factory=lambda: [0.38, 0.97, 0.8])
+    visualization_height: int = 256
+    visualization_width: int = 256
+
+    state_dim: int = 4
+    action_dim: int = 4
+    ee_pose_dim: int = 8
+
+    def __post_init__(self):
+        self._build_features()
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "cameras": tuple(self.cameras),
+            "image_height": self.image_height,
+            "image_width": self.image_width,
+            "num_points": self.num_points,
+            "point_cloud_bounds": (tuple(self.point_cloud_bounds_min), tuple(self.point_cloud_bounds_max)),
+            "episode_length": self.episode_length,
+            "visualization_height": self.visualization_height,
+            "visualization_width": self.visualization_width,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
+
+        if self.task is None:
+            raise ValueError("metaworld_3d needs --env.task (a v3 task such as drawer-open-v3, or a difficulty group)")
+        tasks = expand_metaworld_tasks(self.task)
+        kwargs = self.gym_kwargs
+        out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
+        for group in [s.strip() for s in self.task.split(",") if s.strip()]:
+            names = expand_metaworld_tasks(group)
+            out[group] = {
+                tid: self._vector_env([_MetaWorldFactory(name, kwargs) for _ in range(n_envs)], n_envs, use_async_envs)
+                for tid, name in enumerate(names)
+            }
+        assert sum(len(v) for v in out.values()) == len(tasks)
+        return out
+
+
+@dataclass
+class _MetaWorldFactory:
+    """Picklable env factory (forkserver workers rebuild the env themselves)."""
+
+    task: str
+    kwargs: dict
+
+    def __call__(self):
+        from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
+
+        return MetaWorld3DEnv(self.task, **self.kwargs)

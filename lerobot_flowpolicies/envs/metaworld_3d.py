@@ -1,0 +1,199 @@
+"""Meta-World v3 with RGB-D, calibration, point clouds and end-effector pose.
+
+Same task names, 4-D state, 4-D delta action, success signal and seeding as LeRobot's own
+``metaworld`` wrapper, plus the 3D observations a point-cloud policy needs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lerobot_flowpolicies.common.geometry import point_cloud_numpy
+from lerobot_flowpolicies.envs.cameras import CameraRig
+from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
+
+# DP3 / LeRobot move `corner2` to this position so the workspace fills the view.
+DP3_CORNER2_POS = (0.75, 0.075, 0.7)
+# Cameras whose images come out rotated by 180 degrees (Meta-World's XML axes); we rotate them upright.
+UPSIDE_DOWN_CAMERAS = ("corner", "corner2")
+
+ACTION_DIM = 4
+STATE_DIM = 4
+EE_POSE_DIM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
+
+
+class MetaWorld3DEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+
+    def __init__(
+        self,
+        task: str,
+        cameras: tuple[str, ...] = ("corner2",),
+        image_height: int = 128,
+        image_width: int = 128,
+        num_points: int = 1024,
+        point_cloud_bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+            (-0.55, 0.3, 0.005), (0.38, 0.97, 0.8)
+        ),
+        episode_length: int = 200,
+        render_mode: str = "rgb_array",
+        visualization_height: int = 256,
+        visualization_width: int = 256,
+        segmentation: bool = False,
+    ):
+        super().__init__()
+        tables = metaworld_task_tables()
+        self.task = task.removeprefix("metaworld-")
+        if self.task not in tables.descriptions:
+            raise ValueError(
+                f"unknown Meta-World task {task!r}; expected one of the 50 v3 tasks, e.g. "
+                f"{sorted(tables.descriptions)[:4]}... (full list: lerobot_flowpolicies.envs.tasks)"
+            )
+        self.task_description = tables.descriptions[self.task]
+        self.cameras = tuple(cameras)
+        self.image_height, self.image_width = image_height, image_width
+        self.num_points = num_points
+        self.bounds = point_cloud_bounds
+        self.render_mode = render_mode
+        self.visualization_size = (visualization_height, visualization_width)
+        self.segmentation = segmentation
+        self._max_episode_steps = episode_length
+        self._env = None
+        self._rig = None
+        self._viz_rig = None
+        self.last_raw_obs: np.ndarray | None = None
+        self.last_frames = None
+        self.last_point_body_ids: np.ndarray | None = None
+
+        h, w = image_height, image_width
+        obs = {
+            "pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras}),
+            "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
+            "point_cloud": spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32),
+            "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
+        }
+        for c in self.cameras:
+            obs[f"depth.{c}"] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
+            obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
+            obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
+
+    # -- MuJoCo access -----------------------------------------------------------------------
+    def _ensure_env(self):
+        """Build lazily so each vector-env worker owns its own GL context."""
+        if self._env is not None:
+            return
+        import metaworld
+
+        mt1 = metaworld.MT1(self.task, seed=42)
+        env = mt1.train_classes[self.task](render_mode=None)
+        env.set_task(mt1.train_tasks[0])
+        cam_id = env.model.camera("corner2").id
+        env.model.cam_pos[cam_id] = DP3_CORNER2_POS
+        env.max_path_length = max(env.max_path_length, self._max_episode_steps)
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        self._env = env
+        self._rig = CameraRig(
+            env.model, list(self.cameras), self.image_height, self.image_width,
+            flip_vertical={c: c in UPSIDE_DOWN_CAMERAS for c in self.cameras},
+        )
+
+    @property
+    def model(self):
+        self._ensure_env()
+        return self._env.model
+
+    @property
+    def data(self):
+        self._ensure_env()
+        return self._env.data
+
+    @property
+    def rig(self) -> CameraRig:
+        self._ensure_env()
+        return self._rig
+
+    def body_poses(self) -> np.ndarray:
+        """(nbody, 12): world position (3) and row-major rotation (9) of every body."""
+        return np.concatenate([self.data.xpos, self.data.xmat], axis=1).copy()
+
+    # -- observations -------------------------------------------------------------------------
+    def _observe(self, raw_obs: np.ndarray) -> dict[str, Any]:
+        self.last_raw_obs = raw_obs
+        frames = self._rig.render(self._env.data, segmentation=self.segmentation)
+        self.last_frames = frames
+        depths = [frames[c].depth for c in self.cameras]
+        colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in self.cameras]
+        if self.segmentation:
+            body_of_geom = np.append(self._env.model.geom_bodyid, -1)  # seg -1 -> body -1
+            colors = [
+                np.concatenate([col, body_of_geom[frames[c].segmentation][..., None].astype(np.float32)], -1)
+                for col, c in zip(colors, self.cameras, strict=True)
+            ]
+        cloud, _ = point_cloud_numpy(
+            depths, [frames[c].intrinsics for c in self.cameras], [frames[c].extrinsics for c in self.cameras],
+            self.num_points, colors=colors, bounds_min=self.bounds[0], bounds_max=self.bounds[1],
+            zfar=self._rig.zfar,
+        )
+        if self.segmentation:
+            self.last_point_body_ids = cloud[:, 6].astype(np.int64)
+            cloud = cloud[:, :6]
+        obs = {
+            "pixels": {c: frames[c].rgb for c in self.cameras},
+            "agent_pos": raw_obs[:STATE_DIM].astype(np.float64),
+            "point_cloud": cloud,
+            "ee_pose": self.ee_pose(),
+        }
+        for c in self.cameras:
+            obs[f"depth.{c}"] = frames[c].depth[..., None]
+            obs[f"intrinsics.{c}"] = frames[c].intrinsics
+            obs[f"extrinsics.{c}"] = frames[c].extrinsics
+        return obs
+
+    def ee_pose(self) -> np.ndarray:
+        hand = self._env.data.body("hand")
+        gripper = np.clip(self.last_raw_obs[3], 0.0, 1.0)
+        return np.concatenate([self._env.tcp_center, hand.xquat, [gripper]]).astype(np.float32)
+
+    # -- gym API ------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self._ensure_env()
+        super().reset(seed=seed)
+        if seed is not None:
+            self._env.seed(seed)
+        raw_obs, _ = self._env.reset()
+        return self._observe(raw_obs), {"is_success": False, "task": self.task}
+
+    def step(self, action: np.ndarray):
+        self._ensure_env()
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(
+                f"metaworld_3d expects a ({ACTION_DIM},) delta action (xyz * 0.01 m + gripper effort), "
+                f"got shape {action.shape}"
+            )
+        raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        is_success = bool(info.get("success", 0))
+        truncated = self._env.curr_path_length >= self._max_episode_steps
+        info = {**info, "task": self.task, "is_success": is_success}
+        return self._observe(raw_obs), float(reward), is_success, truncated and not is_success, info
+
+    def render(self) -> np.ndarray:
+        self._ensure_env()
+        if self._viz_rig is None:
+            h, w = self.visualization_size
+            self._viz_rig = CameraRig(
+                self._env.model, [self.cameras[0]], h, w,
+                flip_vertical={self.cameras[0]: self.cameras[0] in UPSIDE_DOWN_CAMERAS},
+            )
+        return self._viz_rig.render(self._env.data, depth=False)[self.cameras[0]].rgb
+
+    def close(self):
+        if self._env is not None:
+            self._env.close()

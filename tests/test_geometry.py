@@ -1,0 +1,121 @@
+"""Geometry against hand-computed values."""
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_flowpolicies.common import geometry as g
+
+K = torch.tensor([[100.0, 0.0, 49.5], [0.0, 100.0, 39.5], [0.0, 0.0, 1.0]])
+
+
+def test_unproject_centre_pixel_known_pose():
+    # Camera at (1, 2, 3) looking down the world -z axis: OpenCV z = world -z, x = world x, y = world -y.
+    ext = torch.eye(4)
+    ext[:3, :3] = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    ext[:3, 3] = torch.tensor([1.0, 2.0, 3.0])
+    depth = torch.full((80, 100), 2.0)
+    pts, valid = g.depth_to_world_points(depth, K, ext)
+    assert valid.all()
+    pts = pts.reshape(80, 100, 3)
+    # pixel (u, v) = (49.5, 39.5) is the optical axis; (59, 39) and (60, 40) bracket it
+    # hand computed: pixel u=69, v=39 -> x_c = (69-49.5)/100*2 = 0.39, y_c = (39-39.5)/100*2 = -0.01
+    np.testing.assert_allclose(pts[39, 69].numpy(), [1.39, 2.01, 1.0], atol=1e-6)
+    np.testing.assert_allclose(pts[0, 0].numpy(), [1 - 0.99, 2 + 0.79, 1.0], atol=1e-6)
+
+
+def test_project_then_unproject_round_trip():
+    torch.manual_seed(0)
+    angle = 0.3
+    ext = torch.eye(4)
+    ext[:3, :3] = torch.tensor(
+        [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]], dtype=torch.float32
+    )
+    ext[:3, 3] = torch.tensor([0.2, -0.1, 0.5])
+    cam_pts = torch.rand(50, 3) * torch.tensor([0.4, 0.4, 1.0]) + torch.tensor([-0.2, -0.2, 0.5])
+    world = g.transform_points(cam_pts, ext)
+    uv, z = g.project_points(world, K, ext)
+    np.testing.assert_allclose(z.numpy(), cam_pts[:, 2].numpy(), atol=1e-5)
+    # unproject each point from its (fractional) pixel and depth
+    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
+    back = g.transform_points(torch.stack([x, y, z], -1), ext)
+    np.testing.assert_allclose(back.numpy(), world.numpy(), atol=1e-5)
+
+
+def test_background_and_bad_depth_masked():
+    depth = torch.tensor([[1.0, 82.9], [float("nan"), 0.0]])
+    k = torch.tensor([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
+    _, valid = g.depth_to_world_points(depth, k, torch.eye(4), zfar=83.0)
+    assert valid.tolist() == [True, False, False, False]
+
+
+def test_batched_matches_unbatched_and_channel_dim():
+    depth = torch.rand(3, 8, 10) + 0.5
+    ks = K[None].repeat(3, 1, 1)
+    exts = torch.eye(4)[None].repeat(3, 1, 1)
+    exts[1, :3, 3] = torch.tensor([1.0, 0, 0])
+    pts, _ = g.depth_to_world_points(depth[..., None], ks, exts)
+    for b in range(3):
+        single, _ = g.depth_to_world_points(depth[b], ks[b], exts[b])
+        torch.testing.assert_close(pts[b], single)
+
+
+def test_fps_hand_example_and_determinism():
+    pts = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0.1, 0, 0], [10, 0, 0], [5, 0, 0]]])
+    idx, mask = g.farthest_point_sampling(pts, 3)
+    # start at 0, farthest is 10 (idx 3), then the point maximising min distance is 5 (idx 4)
+    assert idx.tolist() == [[0, 3, 4]]
+    assert mask.all()
+    idx2, _ = g.farthest_point_sampling(pts, 3)
+    assert torch.equal(idx, idx2)
+
+
+def test_fps_padding_rule_and_invalid_points_skipped():
+    pts = torch.tensor([[[0.0, 0, 0], [100, 0, 0], [1, 0, 0], [2, 0, 0]]])
+    valid = torch.tensor([[True, False, True, True]])
+    idx, mask = g.farthest_point_sampling(pts, 5, valid)
+    assert set(idx[0, :3].tolist()) == {0, 2, 3}
+    assert idx[0, 3:].tolist() == [0, 0]  # padding repeats the first selected point
+    assert mask.tolist() == [[True, True, True, False, False]]
+    empty_idx, empty_mask = g.farthest_point_sampling(pts, 2, torch.zeros(1, 4, dtype=torch.bool))
+    assert not empty_mask.any() and empty_idx.tolist() == [[0, 0]]
+
+
+def test_crop_and_build_point_cloud_fusion():
+    k = torch.tensor([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
+    depth = torch.ones(1, 2, 2)
+    ext_a = torch.eye(4)[None]
+    ext_b = torch.eye(4)[None].clone()
+    ext_b[0, :3, 3] = torch.tensor([10.0, 0, 0])  # second camera shifted 10 m
+    rgb = torch.full((1, 2, 2, 3), 0.5)
+    pc, mask = g.build_point_cloud([depth, depth], [k[None], k[None]], [ext_a, ext_b], 8, colors=[rgb, rgb])
+    assert pc.shape == (1, 8, 6) and mask.all()
+    assert (pc[0, :, 0] > 5).sum() == 4  # four points from each camera
+    pc, mask = g.build_point_cloud(
+        [depth, depth], [k[None], k[None]], [ext_a, ext_b], 8, bounds_min=[-1, -1, -1], bounds_max=[1, 1, 2]
+    )
+    assert mask.sum() == 4 and (pc[0, mask[0], 0] < 5).all()
+
+
+def test_voxel_downsample_one_point_per_voxel():
+    pts = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.5, 0.5, 0.5]], dtype=np.float32)
+    out = g.voxel_downsample(pts, 0.1)
+    np.testing.assert_array_equal(out, pts[[0, 2]])
+    with pytest.raises(ValueError, match="voxel_size"):
+        g.voxel_downsample(pts, 0)
+
+
+def test_rotation_6d_round_trip_and_quaternion():
+    q = torch.tensor([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], dtype=torch.float32)  # 90 deg about z
+    r = g.quaternion_to_matrix(q)
+    np.testing.assert_allclose(r.numpy(), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)
+    torch.testing.assert_close(g.rotation_6d_to_matrix(g.rotation_matrix_to_6d(r)), r)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    depth = torch.rand(2, 16, 16) + 0.5
+    pts_cpu, _ = g.depth_to_world_points(depth, K, torch.eye(4))
+    pts_gpu, _ = g.depth_to_world_points(depth.cuda(), K.cuda(), torch.eye(4).cuda())
+    torch.testing.assert_close(pts_gpu.cpu(), pts_cpu)
