@@ -61,6 +61,10 @@ class Env3DConfig(EnvConfig):
             PolicyProcessorPipeline(steps=[]),
         )
 
+    def make_single_env(self, task: str | None = None, segmentation: bool = False) -> gym.Env:
+        """One unwrapped env (recorder, experts, tests); ``segmentation`` adds per-point body ids."""
+        raise NotImplementedError
+
     def _vector_env(self, factories, n_envs: int, use_async_envs: bool):
         if use_async_envs and n_envs > 1:
             return gym.vector.AsyncVectorEnv(factories, context="forkserver")
@@ -117,6 +121,11 @@ class MetaWorld3DEnvConfig(Env3DConfig):
             }
         assert sum(len(v) for v in out.values()) == len(tasks)
         return out
+
+    def make_single_env(self, task: str | None = None, segmentation: bool = False):
+        from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
+
+        return MetaWorld3DEnv(task or self.task, segmentation=segmentation, **self.gym_kwargs)
 
 
 @dataclass
