@@ -5,6 +5,7 @@ import importlib
 REGISTERING_MODULES = (
     "lerobot_flowpolicies.envs.configs",
     "lerobot_flowpolicies.envs.processor_env3d",
+    "lerobot_flowpolicies.common.processor_steps",
 )
 
 

@@ -16,6 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 
+from lerobot_flowpolicies.common.geometry import BACKGROUND_FRACTION  # noqa: E402
+
 # MuJoCo cameras look along -z with y up; OpenCV looks along +z with y down.
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 
@@ -25,7 +27,7 @@ _LIVE_RENDERERS: list = []  # never garbage-collected: see module docstring
 @dataclass
 class CameraFrame:
     rgb: np.ndarray  # (H, W, 3) uint8
-    depth: np.ndarray  # (H, W) float32 metres; background = zfar
+    depth: np.ndarray  # (H, W) float32 metres; 0 where nothing was hit (background)
     intrinsics: np.ndarray  # (3, 3) float32
     extrinsics: np.ndarray  # (4, 4) float32 world-from-camera, OpenCV axes
     segmentation: np.ndarray | None = None  # (H, W) int32 geom id, -1 for background / non-geom
@@ -92,6 +94,8 @@ class CameraRig:
                 r.enable_depth_rendering()
                 self._update(data, cid)
                 out_depth = r.render().astype(np.float32).copy()
+                # Background (far plane) becomes 0 = "no measurement", as real depth cameras report it.
+                out_depth[out_depth >= BACKGROUND_FRACTION * self.zfar] = 0.0
                 r.disable_depth_rendering()
             if segmentation:
                 r.enable_segmentation_rendering()

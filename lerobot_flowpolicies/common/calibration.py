@@ -1,0 +1,83 @@
+"""Camera calibration for datasets that do not carry it per frame (real depth-camera recordings).
+
+File format (JSON, OpenCV convention: x right, y down, z forward; metres)::
+
+    {
+      "convention": "opencv",
+      "cameras": {
+        "front": {
+          "intrinsics": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+          "world_from_camera": [[r11, r12, r13, tx], [r21, r22, r23, ty], [r31, r32, r33, tz], [0, 0, 0, 1]]
+        }
+      }
+    }
+
+Intrinsics are for the image resolution stored in the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+class CalibrationError(ValueError):
+    pass
+
+
+def validate_intrinsics(k, where: str) -> np.ndarray:
+    k = np.asarray(k, dtype=np.float64)
+    if k.shape[-2:] != (3, 3):
+        raise CalibrationError(f"{where}: intrinsics must be 3x3, got shape {k.shape}")
+    if not np.isfinite(k).all():
+        raise CalibrationError(f"{where}: intrinsics contain NaN/inf")
+    if (k[..., 0, 0] <= 0).any() or (k[..., 1, 1] <= 0).any():
+        raise CalibrationError(f"{where}: focal lengths fx, fy must be > 0, got {k[..., 0, 0]}, {k[..., 1, 1]}")
+    return k
+
+
+def validate_extrinsics(t, where: str) -> np.ndarray:
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape[-2:] != (4, 4):
+        raise CalibrationError(f"{where}: world_from_camera must be 4x4, got shape {t.shape}")
+    if not np.isfinite(t).all():
+        raise CalibrationError(f"{where}: world_from_camera contains NaN/inf")
+    if not np.allclose(t[..., 3, :], [0, 0, 0, 1], atol=1e-4):
+        raise CalibrationError(f"{where}: world_from_camera last row must be [0, 0, 0, 1], got {t[..., 3, :]}")
+    rot = t[..., :3, :3]
+    gram = np.einsum("...ji,...jk->...ik", rot, rot)
+    if not np.allclose(gram, np.eye(3), atol=1e-3):
+        raise CalibrationError(f"{where}: world_from_camera rotation is not orthonormal (R^T R != I)")
+    return t
+
+
+def load_calibration_file(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """-> {camera: {"intrinsics": (3, 3), "extrinsics": (4, 4)}} (validated)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"calibration file {str(path)!r} does not exist")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"calibration file {str(path)!r} is not valid JSON: {e}") from e
+    return parse_calibration(raw, where=str(path))
+
+
+def parse_calibration(raw: dict, where: str = "calibration") -> dict[str, dict[str, np.ndarray]]:
+    if raw.get("convention", "opencv") != "opencv":
+        raise CalibrationError(f"{where}: only the 'opencv' convention is supported, got {raw.get('convention')!r}")
+    cams = raw.get("cameras")
+    if not isinstance(cams, dict) or not cams:
+        raise CalibrationError(f"{where}: expected a non-empty 'cameras' mapping, got {type(cams).__name__}")
+    out = {}
+    for name, cal in cams.items():
+        for field in ("intrinsics", "world_from_camera"):
+            if field not in cal:
+                raise CalibrationError(f"{where}: camera {name!r} lacks {field!r}")
+        out[name] = {
+            "intrinsics": validate_intrinsics(cal["intrinsics"], f"{where}: camera {name!r}"),
+            "extrinsics": validate_extrinsics(cal["world_from_camera"], f"{where}: camera {name!r}"),
+        }
+    return out
