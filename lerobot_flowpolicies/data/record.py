@@ -1,0 +1,305 @@
+"""`flowpolicies-record`: scripted-expert demonstrations -> LeRobotDataset v3 with depth and scene flow.
+
+    flowpolicies-record --env.type=metaworld_3d --env.task=drawer-open-v3 --num_episodes=10 \
+        --dataset.repo_id=local/mw_drawer --dataset.root=DIR
+
+Episodes are simulated in worker processes (one env each) and written in seed order by the main
+process, so the dataset does not depend on the worker count. Seeds are tried from `seed_start`
+upward; only successful episodes are kept, and every kept episode's seed is stored (per frame as
+`episode_seed` and in `meta/flowpolicies_recording.json`) so any episode can be regenerated.
+"""
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_flowpolicies.common import keys
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+
+RECORDING_META = "meta/flowpolicies_recording.json"
+
+
+@dataclass
+class DatasetOutputConfig:
+    repo_id: str = "local/flowpolicies_demo"
+    # Where the dataset goes; default: LeRobot's cache ($HF_LEROBOT_HOME/<repo_id>).
+    root: str | None = None
+    # RGB as mp4 video (LeRobot's default for real robots) or lossless PNG frames; depth is always lossless.
+    video: bool = False
+    private: bool = False
+
+
+@dataclass
+class RecordConfig:
+    env: EnvConfig = field(default_factory=MetaWorld3DEnvConfig)
+    dataset: DatasetOutputConfig = field(default_factory=DatasetOutputConfig)
+    num_episodes: int = 10
+    seed_start: int = 0
+    # Stop after this many tried seeds even if fewer episodes succeeded (default 5 x num_episodes).
+    max_attempts: int | None = None
+    # Exact 3D scene-flow labels for 3D FDP (observation.scene_flow.*).
+    scene_flow: bool = True
+    flow_num_queries: int = 100
+    flow_horizon: int = 16
+    num_workers: int = 1
+    overwrite: bool = False
+    push_to_hub: bool = False
+
+    def __post_init__(self):
+        if self.num_episodes < 1:
+            raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+
+
+# -- features ------------------------------------------------------------------------------
+
+
+def dataset_features(cfg: RecordConfig, state_dim: int, action_dim: int, ee_dim: int) -> dict:
+    env = cfg.env
+    h, w = env.image_height, env.image_width
+    rgb_dtype = "video" if cfg.dataset.video else "image"
+    feats: dict[str, dict] = {
+        keys.OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
+        keys.ACTION: {"dtype": "float32", "shape": (action_dim,), "names": None},
+        keys.OBS_POINT_CLOUD: {"dtype": "float32", "shape": (env.num_points, 6), "names": ["point", "xyzrgb"]},
+        keys.OBS_EE_POSE: {"dtype": "float32", "shape": (ee_dim,), "names": None},
+        "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    for cam in env.cameras:
+        feats[keys.rgb_key(cam)] = {"dtype": rgb_dtype, "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        feats[keys.depth_key(cam)] = {
+            "dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        }
+        feats[keys.intrinsics_key(cam)] = {"dtype": "float32", "shape": (3, 3), "names": None}
+        feats[keys.extrinsics_key(cam)] = {"dtype": "float32", "shape": (4, 4), "names": None}
+    if cfg.scene_flow:
+        m, t_f = cfg.flow_num_queries, cfg.flow_horizon
+        feats[keys.FLOW_QUERY_POINTS] = {"dtype": "float32", "shape": (m, 3), "names": None}
+        feats[keys.FLOW_DISPLACEMENTS] = {"dtype": "float32", "shape": (t_f, m, 3), "names": None}
+        feats[keys.FLOW_VALID] = {"dtype": "float32", "shape": (t_f, m), "names": None}
+    return feats
+
+
+# -- one episode (runs in a worker) ------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _worker_init(cfg_dict: dict, env_type: str):
+    import torch
+
+    torch.set_num_threads(1)
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_flowpolicies.data.experts import make_expert
+
+    env_cfg = EnvConfig.get_choice_class(env_type)(**cfg_dict["env"])
+    _WORKER["cfg"] = cfg_dict
+    _WORKER["env"] = env_cfg.make_single_env(segmentation=cfg_dict["scene_flow"])
+    _WORKER["expert"] = make_expert(env_cfg)
+
+
+def run_episode(seed: int) -> dict:
+    """Roll out the expert from ``seed``; returns frames (and labels) or just the failure."""
+    env, expert, cfg = _WORKER["env"], _WORKER["expert"], _WORKER["cfg"]
+    obs, _ = env.reset(seed=seed)
+    expert.reset(env, seed)
+    frames, poses, body_ids = [], [], []
+    success = False
+    for _ in range(env._max_episode_steps):
+        action = np.asarray(expert.act(env, obs), dtype=np.float32)
+        frames.append((obs, action))
+        if cfg["scene_flow"]:
+            poses.append(env.body_poses())
+            body_ids.append(env.last_point_body_ids.copy())
+        obs, _, terminated, truncated, info = env.step(action)
+        if info.get("is_success"):
+            success = True
+            break
+        if terminated or truncated:
+            break
+    if not success:
+        return {"seed": seed, "success": False, "frames": None}
+    episode = [_frame_dict(o, a, env.cameras, seed) for o, a in frames]
+    if cfg["scene_flow"]:
+        poses.append(env.body_poses())  # pose after the last action, so the last frame has a next step
+        _add_scene_flow(episode, np.stack(poses), body_ids, cfg["flow_num_queries"], cfg["flow_horizon"])
+    return {"seed": seed, "success": True, "frames": episode}
+
+
+def _frame_dict(obs: dict, action: np.ndarray, cameras, seed: int) -> dict:
+    frame = {
+        keys.OBS_STATE: np.asarray(obs["agent_pos"], dtype=np.float32),
+        keys.ACTION: action,
+        keys.OBS_POINT_CLOUD: obs["point_cloud"].astype(np.float32),
+        keys.OBS_EE_POSE: obs["ee_pose"].astype(np.float32),
+        "episode_seed": np.array([seed], dtype=np.int64),
+    }
+    for cam in cameras:
+        frame[keys.rgb_key(cam)] = obs["pixels"][cam]
+        frame[keys.depth_key(cam)] = obs[f"depth.{cam}"].astype(np.float32)
+        frame[keys.intrinsics_key(cam)] = obs[f"intrinsics.{cam}"].astype(np.float32)
+        frame[keys.extrinsics_key(cam)] = obs[f"extrinsics.{cam}"].astype(np.float32)
+    return frame
+
+
+def _add_scene_flow(episode: list[dict], poses: np.ndarray, body_ids: list[np.ndarray], m: int, horizon: int):
+    from lerobot_flowpolicies.data.scene_flow import scene_flow_labels, select_query_points
+
+    for t, frame in enumerate(episode):
+        cloud = frame[keys.OBS_POINT_CLOUD]
+        idx = select_query_points(cloud, m)
+        queries = cloud[idx, :3]
+        disp, valid = scene_flow_labels(queries, body_ids[t][idx], poses, t, horizon)
+        frame[keys.FLOW_QUERY_POINTS] = queries.astype(np.float32)
+        frame[keys.FLOW_DISPLACEMENTS] = disp
+        frame[keys.FLOW_VALID] = valid
+
+
+# -- the CLI -----------------------------------------------------------------------------------
+
+
+def _check_disk(root: Path, cfg: RecordConfig):
+    h, w = cfg.env.image_height, cfg.env.image_width
+    per_frame = len(cfg.env.cameras) * h * w * (3 + 4) + cfg.env.num_points * 24
+    if cfg.scene_flow:
+        per_frame += cfg.flow_num_queries * cfg.flow_horizon * 16
+    need = per_frame * cfg.env.episode_length * cfg.num_episodes
+    probe = root
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < need:
+        raise OSError(
+            f"not enough disk space under {probe}: recording needs up to {need / 1e9:.2f} GB, {free / 1e9:.2f} GB free"
+        )
+
+
+def record(cfg: RecordConfig) -> Path:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+    from tqdm import tqdm
+
+    env_cfg = cfg.env
+    from lerobot_flowpolicies.data.experts import make_expert
+
+    make_expert(env_cfg)  # fail fast on an unknown task or env type, before any file is written
+    root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    if root.exists():
+        if not cfg.overwrite:
+            raise FileExistsError(f"dataset root {str(root)!r} already exists; pass --overwrite=true to replace it")
+        shutil.rmtree(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    _check_disk(root.parent, cfg)
+
+    probe_env = env_cfg.make_single_env()
+    state_dim = probe_env.observation_space["agent_pos"].shape[0]
+    ee_dim = probe_env.observation_space["ee_pose"].shape[0]
+    action_dim = probe_env.action_space.shape[0]
+    task_description = probe_env.task_description
+    probe_env.close()
+
+    features = dataset_features(cfg, state_dim, action_dim, ee_dim)
+    dataset = LeRobotDataset.create(
+        cfg.dataset.repo_id, fps=env_cfg.fps, features=features, root=root, robot_type=env_cfg.type,
+        use_videos=cfg.dataset.video,
+    )
+    cfg_dict = {"env": _env_fields(env_cfg), "scene_flow": cfg.scene_flow,
+                "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon}
+    max_attempts = cfg.max_attempts or 5 * cfg.num_episodes
+    seeds = range(cfg.seed_start, cfg.seed_start + max_attempts)
+    kept, rejected, frames_written = [], [], 0
+    start = time.perf_counter()
+    ctx = mp.get_context("forkserver")
+    pool = None
+    try:
+        if cfg.num_workers > 1:
+            pool = ctx.Pool(cfg.num_workers, initializer=_worker_init, initargs=(cfg_dict, env_cfg.type))
+            results = pool.imap(run_episode, seeds)
+        else:
+            _worker_init(cfg_dict, env_cfg.type)
+            results = (run_episode(s) for s in seeds)
+        with tqdm(total=cfg.num_episodes, desc=f"recording {env_cfg.task}", unit="episode") as bar:
+            for result in results:
+                if not result["success"]:
+                    rejected.append(result["seed"])
+                    bar.set_postfix(accepted=len(kept), rejected=len(rejected))
+                    continue
+                for frame in result["frames"]:
+                    dataset.add_frame({**frame, "task": task_description})
+                dataset.save_episode()
+                kept.append(result["seed"])
+                frames_written += len(result["frames"])
+                bar.update(1)
+                bar.set_postfix(accepted=len(kept), rejected=len(rejected))
+                if len(kept) == cfg.num_episodes:
+                    break
+    except KeyboardInterrupt:
+        logging.warning("interrupted: keeping the %d complete episodes recorded so far", len(kept))
+    finally:
+        if pool is not None:
+            pool.terminate()
+        dataset.finalize()
+    wall = time.perf_counter() - start
+    tried = len(kept) + len(rejected)
+    summary = {
+        "env": env_cfg.type, "task": env_cfg.task, "env_config": _env_fields(env_cfg),
+        "episode_seeds": kept, "rejected_seeds": rejected,
+        "acceptance_rate": len(kept) / tried if tried else 0.0,
+        "frames": frames_written, "wall_s": wall, "frames_per_s": frames_written / wall if wall else 0.0,
+        "num_workers": cfg.num_workers, "scene_flow": cfg.scene_flow,
+        "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
+    }
+    (root / RECORDING_META).write_text(json.dumps(summary, indent=2))
+    if len(kept) < cfg.num_episodes:
+        logging.warning(
+            "only %d of %d requested episodes succeeded within %d seeds (acceptance %.0f%%)",
+            len(kept), cfg.num_episodes, tried, 100 * summary["acceptance_rate"],
+        )
+    print(
+        f"recorded {len(kept)} episodes ({frames_written} frames, {summary['frames_per_s']:.1f} frames/s, "
+        f"expert acceptance {len(kept)}/{tried}) to {root}"
+    )
+    if cfg.push_to_hub:
+        dataset.push_to_hub(private=cfg.dataset.private)
+    return root
+
+
+def _env_fields(env_cfg) -> dict:
+    """Constructor fields of an env config (what a worker needs to rebuild it)."""
+    data = asdict(env_cfg)
+    for derived in ("features", "features_map"):
+        data.pop(derived, None)
+    return data
+
+
+def load_recording_meta(root: str | Path) -> dict:
+    path = Path(root) / RECORDING_META
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: was this dataset written by flowpolicies-record?")
+    return json.loads(path.read_text())
+
+
+def main():
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from lerobot.configs import parser
+
+    import lerobot_flowpolicies  # noqa: F401  (registers env types before parsing)
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    parser.wrap()(record)()
+
+
+if __name__ == "__main__":
+    main()
