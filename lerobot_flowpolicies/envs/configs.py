@@ -139,3 +139,80 @@ class _MetaWorldFactory:
         from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
 
         return MetaWorld3DEnv(self.task, **self.kwargs)
+
+
+@EnvConfig.register_subclass("aloha_3d")
+@dataclass
+class Aloha3DEnvConfig(Env3DConfig):
+    """gym-aloha's bimanual sims with RGB-D and point clouds; joint (14-D) or end-effector (16-D) control.
+
+    Tasks: AlohaTransferCube-v0, AlohaInsertion-v0. Cameras among top, angle, front_close,
+    left_wrist, right_wrist (and the two pillars). ``control="ee"`` acts through the mocap bodies.
+    """
+
+    task: str | None = "AlohaTransferCube-v0"
+    fps: int = 50
+    control: str = "joint"
+    cameras: list[str] = field(default_factory=lambda: ["top"])
+    image_height: int = 240
+    image_width: int = 320
+    episode_length: int = 400
+    # Workspace crop in world metres: above the table top (z = 0), both arms' reach.
+    point_cloud_bounds_min: list[float] = field(default_factory=lambda: [-0.6, 0.0, 0.005])
+    point_cloud_bounds_max: list[float] = field(default_factory=lambda: [0.6, 1.1, 0.8])
+    visualization_height: int = 480
+    visualization_width: int = 640
+    antialias: bool = False
+
+    state_dim: int = 14
+    action_dim: int = 14
+    ee_pose_dim: int = 16
+
+    def __post_init__(self):
+        from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CAMERAS, ALOHA_CONTROL_MODES, aloha_task_spec
+
+        self.task = aloha_task_spec(self.task).name
+        if self.control not in ALOHA_CONTROL_MODES:
+            raise ValueError(f"aloha_3d --env.control must be one of {ALOHA_CONTROL_MODES}, got {self.control!r}")
+        unknown = [c for c in self.cameras if c not in ALOHA_CAMERAS]
+        if unknown or not self.cameras:
+            raise ValueError(f"aloha_3d --env.cameras: unknown or empty {unknown or self.cameras}; choose from {ALOHA_CAMERAS}")
+        self.action_dim = 14 if self.control == "joint" else 16
+        self._build_features()
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "control": self.control,
+            "cameras": tuple(self.cameras),
+            "image_height": self.image_height,
+            "image_width": self.image_width,
+            "num_points": self.num_points,
+            "point_cloud_bounds": (tuple(self.point_cloud_bounds_min), tuple(self.point_cloud_bounds_max)),
+            "episode_length": self.episode_length,
+            "visualization_height": self.visualization_height,
+            "visualization_width": self.visualization_width,
+            "antialias": self.antialias,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        factories = [_AlohaFactory(self.task, self.gym_kwargs) for _ in range(n_envs)]
+        return {self.task: {0: self._vector_env(factories, n_envs, use_async_envs)}}
+
+    def make_single_env(self, task: str | None = None, segmentation: bool = False):
+        from lerobot_flowpolicies.envs.aloha_3d import Aloha3DEnv
+
+        return Aloha3DEnv(task or self.task, segmentation=segmentation, **self.gym_kwargs)
+
+
+@dataclass
+class _AlohaFactory:
+    """Picklable env factory (forkserver workers rebuild the env themselves)."""
+
+    task: str
+    kwargs: dict
+
+    def __call__(self):
+        from lerobot_flowpolicies.envs.aloha_3d import Aloha3DEnv
+
+        return Aloha3DEnv(self.task, **self.kwargs)

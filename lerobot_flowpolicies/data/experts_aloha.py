@@ -1,0 +1,272 @@
+"""Scripted ALOHA experts (transfer cube, insertion) for ``aloha_3d``, in both control modes.
+
+Written for this package in the spirit of ACT's scripted demos: each arm follows timed
+end-effector waypoints (linear in position, slerp in orientation, gripper in [0, 1]) through the
+mocap bodies. Unlike a pure open-loop script, the hand-over / insertion phases read the carried
+objects' true poses (privileged sim state) and steer the receiving arm onto them, so small grasp
+slips do not spoil an episode.
+
+``control="ee"``: ``act`` returns the 16-D ee action of the current step.
+``control="joint"``: at ``reset`` the expert runs the same script in an internal ``control="ee"``
+copy of the env with the same seed (no rendering), records the arm joints reached after every
+step and the gripper commands, and ``act`` returns those 14-D joint targets step by step — the
+ACT recipe for joint-space demonstrations. Episodes whose ee rollout fails still replay; the
+recorder keeps only successful ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lerobot_flowpolicies.data.experts import ScriptedExpert, register_expert
+
+# Resting heights of the objects' centres on the table (z = 0 is the table top).
+CUBE_REST_Z = 0.02
+PEG_REST_Z = 0.01
+SOCKET_REST_Z = 0.022
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+def axis_angle_quat(axis, degrees: float) -> np.ndarray:
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    half = np.deg2rad(degrees) / 2.0
+    return np.concatenate([[np.cos(half)], np.sin(half) * axis])
+
+
+# Arm bases (world xy) and the direction their grippers point at zero waist angle.
+ARM_BASE_XY = (np.array([-0.469, 0.5]), np.array([0.469, 0.5]))
+ARM_FORWARD_XY = (np.array([1.0, 0.0]), np.array([-1.0, 0.0]))
+
+
+def yaw_towards(arm: int, target_xyz: np.ndarray) -> np.ndarray:
+    """World-z rotation turning arm ``arm``'s gripper to point from its base at ``target_xyz``.
+
+    Without it, targets off the base's axis need the wrist to undo the waist's yaw, which the
+    ViperX cannot do far from its centre line (the arm then lags its mocap by several cm).
+    """
+    d = target_xyz[:2] - ARM_BASE_XY[arm]
+    f = ARM_FORWARD_XY[arm]
+    angle = np.arctan2(f[0] * d[1] - f[1] * d[0], f @ d)
+    return axis_angle_quat([0, 0, 1], np.rad2deg(angle))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+    dot = float(np.dot(q0, q1))
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
+
+
+@dataclass
+class Waypoint:
+    t: int
+    xyz: np.ndarray
+    quat: np.ndarray
+    gripper: float  # 1 open, 0 closed
+
+
+def interpolate(waypoints: list[Waypoint], t: int) -> np.ndarray:
+    """8-D [xyz, quat, gripper] at step ``t`` (held after the last waypoint)."""
+    if t <= waypoints[0].t:
+        w = waypoints[0]
+        return np.concatenate([w.xyz, w.quat, [w.gripper]])
+    for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
+        if a.t <= t <= b.t:
+            s = (t - a.t) / max(b.t - a.t, 1)
+            xyz = a.xyz + s * (b.xyz - a.xyz)
+            return np.concatenate([xyz, slerp(a.quat, b.quat, s), [a.gripper + s * (b.gripper - a.gripper)]])
+    w = waypoints[-1]
+    return np.concatenate([w.xyz, w.quat, [w.gripper]])
+
+
+class AlohaWaypointExpert(ScriptedExpert):
+    """Base: per-arm waypoint lists built at reset from the start ee poses and object poses."""
+
+    def __init__(self, task: str, control: str):
+        self.task = task
+        self.control = control
+        self.t = 0
+        self._joint_plan: np.ndarray | None = None
+        self.ee_rollout_success: bool | None = None  # joint mode: did the internal ee rollout succeed
+
+    # -- subclass hooks -----------------------------------------------------------------------
+    def plan(self, start: np.ndarray, objects: list[np.ndarray]) -> tuple[list[Waypoint], list[Waypoint]]:
+        raise NotImplementedError
+
+    def correct(self, env, t: int, action: np.ndarray) -> np.ndarray:
+        """Closed-loop adjustment from the true object poses (identity by default)."""
+        return action
+
+    # -- ScriptedExpert -------------------------------------------------------------------------
+    def reset(self, env, seed: int) -> None:
+        self.t = 0
+        if env.control == "ee":
+            self._plan_from(env, seed)
+            self._joint_plan = None
+            return
+        self._joint_plan, self.ee_rollout_success = self.joint_plan(env, seed)
+
+    def act(self, env, observation: dict | None = None) -> np.ndarray:
+        t = self.t
+        self.t += 1
+        if self._joint_plan is not None:
+            return self._joint_plan[min(t, len(self._joint_plan) - 1)].astype(np.float32)
+        return self.ee_action(env, t).astype(np.float32)
+
+    # -- internals ------------------------------------------------------------------------------
+    def _plan_from(self, env, seed: int) -> None:
+        start = env.ee_pose().astype(np.float64)
+        objects = [p[:3].copy() for p in env.object_poses(seed)]
+        self.left, self.right = self.plan(start, objects)
+
+    def ee_action(self, env, t: int) -> np.ndarray:
+        action = np.concatenate([interpolate(self.left, t), interpolate(self.right, t)])
+        return self.correct(env, t, action)
+
+    def joint_plan(self, env, seed: int) -> tuple[np.ndarray, bool]:
+        """Run the ee script with ``seed`` in an internal ee env; return (T, 14) joint targets."""
+        from lerobot_flowpolicies.envs.aloha_3d import Aloha3DEnv
+
+        sim = getattr(self, "_ee_sim", None)
+        if sim is None or sim.task != env.task:
+            sim = Aloha3DEnv(env.task, control="ee", cameras=(env.cameras[0],), image_height=8, image_width=8,
+                             episode_length=env._max_episode_steps)
+            self._ee_sim = sim
+        sim.reset_physics(seed)
+        self._plan_from(sim, seed)
+        plan, success = [], False
+        for t in range(env._max_episode_steps):
+            reward = sim.step_physics(self.ee_action(sim, t))
+            success = success or reward == 4
+            q = sim.qpos14()
+            g = sim.gripper_ctrl()
+            q[6], q[13] = g[0], g[1]  # the commanded gripper, not the (blocked) finger position
+            plan.append(q)
+        return np.stack(plan), success
+
+
+class TransferCubeExpert(AlohaWaypointExpert):
+    """Right arm picks the cube from above (tilted 60 deg), lifts it to mid-air; the left arm,
+    rolled 90 deg so its fingers close across the right ones, takes it; the right arm lets go."""
+
+    meet = np.array([0.0, 0.5, 0.25])
+
+    def plan(self, start, objects):
+        cube = objects[0].copy()
+        cube[2] = CUBE_REST_Z
+        l0, r0 = start[:3], start[8:11]
+        lq0, rq0 = start[3:7], start[11:15]
+        carry_q = quat_mul(rq0, axis_angle_quat([0, 1, 0], -60))
+        pick_q = quat_mul(yaw_towards(1, cube), carry_q)
+        left_q = axis_angle_quat([1, 0, 0], 90)
+        m = self.meet
+        right = [
+            Waypoint(0, r0, rq0, 0.0),
+            Waypoint(80, cube + [0, 0, 0.09], pick_q, 1.0),  # above the cube, gripper open
+            Waypoint(120, cube + [0, 0, 0.015], pick_q, 1.0),  # down around it
+            Waypoint(150, cube + [0, 0, 0.015], pick_q, 0.0),  # close
+            Waypoint(200, m + [0.05, 0, 0], carry_q, 0.0),  # lift towards the meeting point
+            Waypoint(220, m, carry_q, 0.0),
+            Waypoint(300, m, carry_q, 0.0),  # hold while the left arm takes it
+            Waypoint(320, m, carry_q, 1.0),  # open
+            Waypoint(360, m + [0.1, 0, 0.02], carry_q, 1.0),  # back off
+            Waypoint(400, m + [0.1, 0, 0.02], carry_q, 1.0),
+        ]
+        left = [
+            Waypoint(0, l0, lq0, 0.0),
+            Waypoint(100, m + [-0.12, 0, -0.015], left_q, 1.0),  # wait beside the meeting point
+            Waypoint(220, m + [-0.12, 0, -0.015], left_q, 1.0),
+            Waypoint(260, m + [0.0, 0, -0.015], left_q, 1.0),  # reach around the cube
+            Waypoint(290, m + [0.0, 0, -0.015], left_q, 0.0),  # close
+            Waypoint(360, m + [-0.1, 0, -0.015], left_q, 0.0),  # pull it away
+            Waypoint(400, m + [-0.1, 0, -0.015], left_q, 0.0),
+        ]
+        return left, right
+
+    def correct(self, env, t, action):
+        # From the reach onwards, steer the left ee's y/z onto the cube actually held in the air.
+        if 220 <= t < 300:
+            cube = env.data.body("box").xpos
+            action[1:3] = [cube[1], cube[2]]
+            if t >= 260:
+                action[0] = cube[0]
+        return action
+
+
+class InsertionExpert(AlohaWaypointExpert):
+    """Both arms grasp from above (tilted 60 deg), lift to a common height and meet; the right arm
+    is steered so the peg's axis lines up with the socket's before pushing it onto the pin."""
+
+    meet = np.array([0.0, 0.5, 0.15])
+
+    def plan(self, start, objects):
+        peg, socket = objects[0].copy(), objects[1].copy()
+        peg[2], socket[2] = PEG_REST_Z, SOCKET_REST_Z
+        l0, r0 = start[:3], start[8:11]
+        lq0, rq0 = start[3:7], start[11:15]
+        rq = quat_mul(rq0, axis_angle_quat([0, 1, 0], -60))
+        lq = quat_mul(lq0, axis_angle_quat([0, 1, 0], 60))
+        m = self.meet
+        right = [
+            Waypoint(0, r0, rq0, 0.0),
+            Waypoint(110, peg + [0, 0, 0.08], rq, 1.0),
+            Waypoint(160, peg + [0, 0, 0.01], rq, 1.0),
+            Waypoint(200, peg + [0, 0, 0.01], rq, 0.0),
+            Waypoint(270, m + [0.12, 0, 0], rq, 0.0),
+            Waypoint(330, m + [0.04, 0, 0], rq, 0.0),
+            Waypoint(400, m + [0.04, 0, 0], rq, 0.0),
+        ]
+        left = [
+            Waypoint(0, l0, lq0, 0.0),
+            Waypoint(110, socket + [0, 0, 0.08], lq, 1.0),
+            Waypoint(160, socket + [0, 0, -0.002], lq, 1.0),
+            Waypoint(200, socket + [0, 0, -0.002], lq, 0.0),
+            Waypoint(270, m + [-0.08, 0, 0], lq, 0.0),
+            Waypoint(400, m + [-0.08, 0, 0], lq, 0.0),
+        ]
+        return left, right
+
+    def correct(self, env, t, action):
+        if t >= 250:
+            # Move the right ee so that the peg's centre sits on the socket's axis (y, z).
+            d = env.data
+            peg, socket = d.body("peg").xpos, d.body("socket").xpos
+            right_ee = env.ee_frame(1)[0]
+            err = socket[1:3] - peg[1:3]
+            action[8 + 1 : 8 + 3] = right_ee[1:3] + err + (action[8 + 1 : 8 + 3] - right_ee[1:3]) * 0.0
+            if t >= 300:
+                # push along x until the peg's tip reaches the pin (peg centre 0.09 m from the socket's)
+                action[8] = min(action[8], right_ee[0] + (socket[0] + 0.09 - peg[0]))
+        return action
+
+
+_EXPERTS = {"AlohaTransferCube-v0": TransferCubeExpert, "AlohaInsertion-v0": InsertionExpert}
+
+
+def make_aloha_expert(task: str, control: str = "joint") -> AlohaWaypointExpert:
+    from lerobot_flowpolicies.envs.aloha_tasks import aloha_task_spec
+
+    name = aloha_task_spec(task).name
+    return _EXPERTS[name](name, control)
+
+
+@register_expert("aloha_3d")
+def _make(env_config):
+    return make_aloha_expert(env_config.task, env_config.control)
