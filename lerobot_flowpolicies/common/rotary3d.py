@@ -1,0 +1,180 @@
+"""3D rotary relative position encoding and the attention layers that use it (3D FlowMatch Actor).
+
+Rotary encoding rotates pairs of query/key channels by angles proportional to the token's x, y or z
+coordinate (metres). The dot product of a rotated query at p and a rotated key at p' then depends
+only on p - p', so attention is invariant to a common translation of the whole scene.
+
+Channel layout. 3DFA (Gkanatsios et al., 2025) splits the model width into three equal blocks
+(x, y, z), each with geometric frequencies base^(-j/n), and rotates q/k over the full width before
+splitting heads. With width 120 and 8 heads a head is 15 channels, so some rotation pairs straddle
+two heads and those heads lose the relative property. Here the pairs are laid out head by head
+(each head keeps floor(head_dim / 2) pairs, an odd channel is left unrotated), then assigned to the
+axes in the same contiguous x | y | z order with the same per-axis frequencies, so every head is
+exactly relative.
+
+Layers follow the authors' post-norm design: ``x = LN(x + Attn(AdaLN(x)))``, ``x = LN(x + FFN(AdaLN(x)))``,
+AdaLN being a zero-initialised scale/shift from a conditioning vector (flow time + proprioception).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class RotaryPositionEncoding3D(nn.Module):
+    """xyz (B, N, 3) -> (cos, sin), each (B, N, d_model), laid out per head (see module docstring)."""
+
+    def __init__(self, d_model: int, num_heads: int, base: float = 10000.0):
+        super().__init__()
+        if d_model % num_heads:
+            raise ValueError(f"d_model={d_model} must be divisible by num_heads={num_heads}")
+        head_dim = d_model // num_heads
+        pairs_per_head = head_dim // 2
+        if pairs_per_head == 0:
+            raise ValueError(f"head dim {head_dim} is too small for rotary encoding (need >= 2 channels)")
+        self.d_model, self.num_heads, self.head_dim = d_model, num_heads, head_dim
+        n_pairs = num_heads * pairs_per_head
+        n_xy = n_pairs // 3
+        counts = (n_xy, n_xy, n_pairs - 2 * n_xy)
+        axis = torch.cat([torch.full((c,), a, dtype=torch.long) for a, c in enumerate(counts)])
+        freq = torch.cat([base ** (-torch.arange(c, dtype=torch.float32) / max(c, 1)) for c in counts])
+        # channel indices of the two members of each pair (within-head, adjacent)
+        head = torch.arange(n_pairs) // pairs_per_head
+        local = torch.arange(n_pairs) % pairs_per_head
+        first = head * head_dim + 2 * local
+        self.register_buffer("pair_axis", axis, persistent=False)
+        self.register_buffer("pair_freq", freq, persistent=False)
+        self.register_buffer("pair_first", first, persistent=False)
+        # partner channel and sign for the rotate-half trick; unpaired channels map to themselves (sin = 0)
+        partner = torch.arange(d_model)
+        sign = torch.zeros(d_model)
+        partner[first], partner[first + 1] = first + 1, first
+        sign[first], sign[first + 1] = -1.0, 1.0
+        self.register_buffer("partner", partner, persistent=False)
+        self.register_buffer("sign", sign, persistent=False)
+
+    @torch.no_grad()
+    def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
+        if xyz.shape[-1] != 3:
+            raise ValueError(f"rotary positions must be (..., 3) xyz, got shape {tuple(xyz.shape)}")
+        angle = xyz.float()[..., self.pair_axis] * self.pair_freq  # (..., P)
+        shape = xyz.shape[:-1] + (self.d_model,)
+        cos = torch.ones(shape, device=xyz.device)
+        sin = torch.zeros(shape, device=xyz.device)
+        c, s = torch.cos(angle), torch.sin(angle)
+        cos[..., self.pair_first], cos[..., self.pair_first + 1] = c, c
+        sin[..., self.pair_first], sin[..., self.pair_first + 1] = s, s
+        return cos, sin
+
+    def rotate(self, x: Tensor, code: tuple[Tensor, Tensor]) -> Tensor:
+        """Apply the rotation to channels of x (B, N, d_model)."""
+        cos, sin = code
+        return x * cos.to(x.dtype) + x[..., self.partner] * self.sign.to(x.dtype) * sin.to(x.dtype)
+
+
+class AdaLN(nn.Module):
+    """Scale/shift from a conditioning vector, zero-initialised so a fresh layer is the identity."""
+
+    def __init__(self, d_model: int):
+        super().__init__()
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(d_model, 2 * d_model))
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        scale, shift = self.modulation(cond).chunk(2, dim=-1)
+        return x * (1 + scale[:, None]) + shift[:, None]
+
+
+class RotaryMultiheadAttention(nn.Module):
+    """Multi-head attention whose q/k are rotated by the 3D positions of their tokens."""
+
+    def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.k_proj = nn.Linear(d_model, d_model)
+        self.v_proj = nn.Linear(d_model, d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.dropout = dropout
+
+    def forward(
+        self,
+        query: Tensor,
+        key: Tensor,
+        value: Tensor,
+        rotary: RotaryPositionEncoding3D | None = None,
+        query_code: tuple[Tensor, Tensor] | None = None,
+        key_code: tuple[Tensor, Tensor] | None = None,
+        key_padding_mask: Tensor | None = None,
+        return_scores: bool = False,
+    ):
+        """key_padding_mask (B, S) is True where a key must be ignored (LeRobot/PyTorch convention)."""
+        q, k, v = self.q_proj(query), self.k_proj(key), self.v_proj(value)
+        if rotary is not None and query_code is not None and key_code is not None:
+            q, k = rotary.rotate(q, query_code), rotary.rotate(k, key_code)
+        b, n_q, d = q.shape
+        h = self.num_heads
+        q = q.view(b, n_q, h, d // h).transpose(1, 2)
+        k = k.view(b, k.shape[1], h, d // h).transpose(1, 2)
+        v = v.view(b, v.shape[1], h, d // h).transpose(1, 2)
+        mask = None
+        if key_padding_mask is not None:
+            mask = (~key_padding_mask)[:, None, None, :]
+        if return_scores:
+            return torch.einsum("bhqd,bhkd->bhqk", q, k) / math.sqrt(d // h)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.out_proj(out.transpose(1, 2).reshape(b, n_q, d))
+
+
+class RotaryAttentionLayer(nn.Module):
+    """Post-norm attention + feed-forward block with optional AdaLN and 3D rotary positions."""
+
+    def __init__(self, d_model: int, num_heads: int, dim_ff: int, dropout: float = 0.1,
+                 use_adaln: bool = True, is_self: bool = False):
+        super().__init__()
+        self.is_self = is_self
+        self.attn = RotaryMultiheadAttention(d_model, num_heads, dropout)
+        self.attn_dropout = nn.Dropout(dropout)
+        self.attn_norm = nn.LayerNorm(d_model)
+        self.attn_adaln = AdaLN(d_model) if use_adaln else None
+        self.ffn = nn.Sequential(
+            nn.Linear(d_model, dim_ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(dim_ff, d_model), nn.Dropout(dropout)
+        )
+        self.ffn_norm = nn.LayerNorm(d_model)
+        self.ffn_adaln = AdaLN(d_model) if use_adaln else None
+
+    def forward(self, x, context, rotary, x_code, context_code, context_padding_mask=None, cond=None):
+        q = x if self.attn_adaln is None or cond is None else self.attn_adaln(x, cond)
+        if self.is_self:
+            kv, context_code = q, x_code
+        else:  # the authors modulate only the queries in cross-attention
+            kv = context
+        x = self.attn_norm(x + self.attn_dropout(
+            self.attn(q, kv, kv, rotary, x_code, context_code, key_padding_mask=context_padding_mask)
+        ))
+        h = x if self.ffn_adaln is None or cond is None else self.ffn_adaln(x, cond)
+        return self.ffn_norm(h + self.ffn(h))
+
+
+class RotaryTransformer(nn.Module):
+    """A stack of :class:`RotaryAttentionLayer` (self-attention when ``is_self``, else cross-attention)."""
+
+    def __init__(self, num_layers: int, d_model: int, num_heads: int, dim_ff: int | None = None,
+                 dropout: float = 0.1, use_adaln: bool = True, is_self: bool = False):
+        super().__init__()
+        self.is_self = is_self
+        self.layers = nn.ModuleList(
+            RotaryAttentionLayer(d_model, num_heads, dim_ff or d_model, dropout, use_adaln, is_self)
+            for _ in range(num_layers)
+        )
+
+    def forward(self, x, rotary, x_code, context=None, context_code=None, padding_mask=None, cond=None):
+        """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self)."""
+        for layer in self.layers:
+            x = layer(x, context, rotary, x_code, context_code, padding_mask, cond)
+        return x

@@ -1,0 +1,299 @@
+"""`--policy.type=3dfa`: 3D FlowMatch Actor (Gkanatsios et al., 2025, arXiv 2508.11002).
+
+Light to import: no torchvision, diffusers or simulator here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+from lerobot_flowpolicies.common import keys
+
+ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
+EE_POSE_PER_ARM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
+ACTION_PER_ARM = {"ee_quat": 8, "ee_6d": 10}
+
+
+class FlowMatchActorInputError(ValueError):
+    """A dataset/env whose inputs or actions 3DFA cannot use, with what was expected and found."""
+
+
+@PreTrainedConfig.register_subclass("3dfa")
+@dataclass
+class FlowMatchActor3DConfig(PreTrainedConfig):
+    """3D FlowMatch Actor: flow matching over end-effector trajectories with a 3D-rotary transformer.
+
+    Inputs (per camera ``<cam>``): ``observation.images.<cam>`` RGB, ``observation.images.<cam>_depth``
+    (in ``depth_unit``, converted to metres by the preprocessor), ``observation.intrinsics.<cam>`` and
+    ``observation.extrinsics.<cam>`` (world-from-camera, OpenCV) unless ``calibration_file`` gives a fixed
+    calibration; ``observation.ee_pose`` (8 per arm: xyz, quaternion wxyz, gripper) for the last
+    ``n_obs_steps`` (nhist, 3 in the paper) steps. ``observation.state`` is not used.
+
+    Actions (``action_mode``; "auto" infers it from the action and ee-pose sizes):
+      - ``ee_quat``: absolute end-effector pose per arm [xyz, quaternion wxyz, gripper] (ALOHA
+        ``control="ee"``, 16-D bimanual). Rotations become 6D inside; outputs go back to quaternions.
+      - ``ee_6d``: the same with the 6D rotation (first two matrix columns) instead of the quaternion.
+      - ``delta_xyz``: Meta-World's 4-D action [dx, dy, dz, grip effort], the hand moving by
+        ``delta_action_scale`` metres per unit. As in the authors' "relative" mode the model denoises the
+        normalised deltas, and the trajectory tokens sit at the 3D points the deltas reach when integrated
+        from the current end-effector position. These actions carry no rotation (Meta-World keeps the hand
+        orientation fixed), so the rotation input, head and loss are dropped.
+      Joint-space actions (e.g. ALOHA's 14-D joints) are rejected: 3DFA attends in 3D from where the
+      end-effector is going, so it needs end-effector trajectories (record ALOHA with ``control="ee"``).
+
+    Gripper: predicted as a logit trained with BCE against the gripper value mapped from
+    ``gripper_range`` to [0, 1] (soft targets, so continuous values are reproduced: Meta-World's effort in
+    [-1, 1], ALOHA's opening in [0, 1]); the output is the sigmoid mapped back to ``gripper_range``.
+
+    Normalisation: LeRobot's normaliser is identity for every feature (geometry must stay metric; RGB is
+    normalised inside the backbone with its own statistics). Positions are normalised to [-1, 1] inside the
+    model from the dataset's action min/max widened by ``workspace_margin`` metres (delta mode: widened by
+    ``delta_margin_fraction`` of the range), stored as a buffer in the checkpoint; rotary encodings use
+    unnormalised metres.
+
+    Paper defaults kept here: width 120, 8 heads, 2 cross-attention + 4 self-attention layers (plus 2
+    self-attention layers in each of the position and rotation heads, as in the authors' code), nhist 3,
+    stride-8 feature pyramid level, density-biased sampling of 1/4 of the scene tokens (8 neighbours),
+    rectified flow with logit-normal(0, 1.5) times and 5 Euler steps, loss 30 L1(pos) + 10 L1(rot) +
+    BCE(gripper), AdamW lr 1e-4 betas (0.9, 0.95) weight decay 1e-10, grad clip 10, constant LR. The paper
+    trains 300k iterations at batch 256 (``--steps=300000 --batch_size=256``) with frozen CLIP RN50
+    (``backbone=clip_rn50`` + a local ``RN50.pt`` + ``freeze_backbone=true``); CLIP weights are never
+    downloaded, so the default backbone is a ResNet-50 trained from scratch. See configs/policies/3dfa_cpu.json
+    for a CPU-size preset.
+
+    Choices where the paper is silent or where LeRobot differs (documented deviations):
+      - Rotary pairs are laid out per head so each head is exactly relative (see common/rotary3d.py).
+      - The flow time t in [0, 1] is embedded as a float at training and inference (the authors' sampler
+        casts it to an integer at inference).
+      - Scene tokens whose depth is missing, or outside ``scene_bounds_*`` when set, are masked out of
+        attention and sampling.
+      - ``proprio_use_pose`` (off by default = the authors' design, where proprio queries carry position only
+        through the rotary encoding) adds a linear embedding of each history pose's 6D rotation + gripper.
+      - Language conditioning is not available (``use_language`` must stay false): it needs a CLIP text
+        encoder, which is never downloaded.
+      - No image/point augmentation (the authors use random affine + resized crops).
+    """
+
+    # Observation history (nhist) and action chunking.
+    n_obs_steps: int = 3
+    horizon: int = 16
+    n_action_steps: int = 8
+    drop_n_last_frames: int | None = None  # None -> horizon - n_action_steps
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # Inputs.
+    cameras: list[str] = field(default_factory=list)  # empty: every camera with RGB + depth in the features
+    depth_unit: str = "mm"  # unit of observation.images.<cam>_depth (LeRobot's --dataset.depth_output_unit)
+    calibration_file: str | None = None  # fixed calibration for datasets without per-frame calibration
+    resize_shape: list[int] | None = None  # resize RGB to (H, W) before the backbone; None keeps it
+    scene_bounds_min: list[float] | None = None  # optional workspace crop of scene tokens (metres)
+    scene_bounds_max: list[float] | None = None
+
+    # Actions.
+    action_mode: str = "auto"
+    delta_action_scale: float = 0.01  # metres per delta-action unit (Meta-World mocap)
+    gripper_range: list[float] | None = None  # None: [-1, 1] for delta_xyz, [0, 1] for ee_*
+    workspace_margin: float = 0.04  # metres added to the action position min/max
+    delta_margin_fraction: float = 0.05
+
+    # Scene encoder.
+    backbone: str = "resnet50"  # resnet18/34/50/101 or clip_rn50
+    pretrained_backbone_weights: str | None = None  # None: from scratch (never a download)
+    freeze_backbone: bool = False
+    backbone_num_stages: int = 4  # ResNet stages kept (2 is enough for stride 8: a truncated CPU model)
+    feature_stride: int = 8
+    use_group_norm: bool = False
+    scene_sampling: str = "density"  # "density" (keep the sparsest 1/factor in feature space) or "fps"
+    scene_sampling_factor: int = 4
+    density_knn: int = 8
+
+    # Denoising transformer.
+    embedding_dim: int = 120
+    num_attn_heads: int = 8
+    num_cross_attn_layers: int = 2
+    num_self_attn_layers: int = 4
+    num_head_attn_layers: int = 2
+    num_proprio_attn_layers: int = 3
+    dropout: float = 0.1
+    rotary_base: float = 10000.0
+    proprio_use_pose: bool = False
+    use_language: bool = False
+
+    # Generative model.
+    noise_model: str = "rectified_flow"  # or "ddpm" (ablation)
+    num_inference_steps: int | None = None  # None: 5 for rectified_flow, num_train_timesteps for ddpm
+    num_train_timesteps: int = 100  # ddpm only
+    logit_normal_std: float = 1.5
+    position_loss_weight: float = 30.0
+    rotation_loss_weight: float = 10.0
+    gripper_loss_weight: float = 1.0
+    mask_loss_for_padding: bool = True
+
+    # Optimiser (the authors': AdamW, constant LR, clip 10).
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-10
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.noise_model not in ("rectified_flow", "ddpm"):
+            raise ValueError(f"noise_model must be 'rectified_flow' or 'ddpm', got {self.noise_model!r}")
+        if self.scene_sampling not in ("density", "fps"):
+            raise ValueError(f"scene_sampling must be 'density' or 'fps', got {self.scene_sampling!r}")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps (nhist) must be >= 1, got {self.n_obs_steps}")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
+        if self.embedding_dim % self.num_attn_heads:
+            raise ValueError(
+                f"embedding_dim={self.embedding_dim} must be divisible by num_attn_heads={self.num_attn_heads}"
+            )
+        if self.scene_sampling_factor < 1:
+            raise ValueError(f"scene_sampling_factor must be >= 1, got {self.scene_sampling_factor}")
+        if (self.scene_bounds_min is None) != (self.scene_bounds_max is None):
+            raise ValueError("set both scene_bounds_min and scene_bounds_max, or neither")
+        if self.use_language:
+            raise ValueError(
+                "use_language=true is not available: 3DFA's language path needs a CLIP text encoder and this "
+                "package never downloads one; train without language (the default)"
+            )
+        if self.depth_unit not in keys.DEPTH_UNIT_SCALE:
+            raise ValueError(f"depth_unit must be one of {sorted(keys.DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
+        if self.gripper_range is not None and (len(self.gripper_range) != 2 or self.gripper_range[0] >= self.gripper_range[1]):
+            raise ValueError(f"gripper_range must be [low, high] with low < high, got {self.gripper_range}")
+        if self.drop_n_last_frames is None:
+            self.drop_n_last_frames = self.horizon - self.n_action_steps
+
+    # -- LeRobot hooks -------------------------------------------------------------------------
+    @property
+    def observation_delta_indices(self) -> list:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list:
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=tuple(self.optimizer_betas),
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self):
+        return None  # constant learning rate, as the authors
+
+    @property
+    def resolved_num_inference_steps(self) -> int:
+        if self.num_inference_steps is not None:
+            return self.num_inference_steps
+        return 5 if self.noise_model == "rectified_flow" else self.num_train_timesteps
+
+    # -- features -------------------------------------------------------------------------------
+    def camera_names(self) -> list[str]:
+        if self.cameras:
+            return list(self.cameras)
+        prefix = "observation.images."
+        names = []
+        for key in self.input_features:
+            if key.startswith(prefix) and not key.endswith("_depth"):
+                cam = key[len(prefix):]
+                if keys.depth_key(cam) in self.input_features:
+                    names.append(cam)
+        return names
+
+    @property
+    def num_arms(self) -> int:
+        ft = self.input_features.get(keys.OBS_EE_POSE)
+        return 0 if ft is None else ft.shape[-1] // EE_POSE_PER_ARM
+
+    def resolved_action_mode(self) -> str:
+        """The action layout, inferred from sizes when ``action_mode="auto"``; rejects joint-space actions."""
+        action = self.output_features.get(keys.ACTION)
+        if action is None:
+            raise FlowMatchActorInputError(f"3dfa needs an {keys.ACTION!r} output feature; found {sorted(self.output_features)}")
+        action_dim, arms = action.shape[-1], self.num_arms
+        fits = {
+            "delta_xyz": arms == 1 and action_dim == 4,
+            "ee_quat": action_dim == ACTION_PER_ARM["ee_quat"] * arms,
+            "ee_6d": action_dim == ACTION_PER_ARM["ee_6d"] * arms,
+        }
+        if self.action_mode != "auto":
+            if not fits[self.action_mode]:
+                raise FlowMatchActorInputError(
+                    f"action_mode={self.action_mode!r} expects {_expected(self.action_mode, arms)}, but 'action' has "
+                    f"{action_dim} dims (with {arms} arm(s) from observation.ee_pose)"
+                )
+            return self.action_mode
+        for mode in ("delta_xyz", "ee_quat", "ee_6d"):
+            if fits[mode]:
+                return mode
+        raise FlowMatchActorInputError(
+            f"3dfa predicts end-effector trajectories, but 'action' has {action_dim} dims, which is none of: "
+            f"4 (Meta-World delta xyz + gripper), {8 * arms} ({arms} arm(s) x [xyz, quat wxyz, gripper]) or "
+            f"{10 * arms} ({arms} arm(s) x [xyz, 6D rotation, gripper]). It looks like joint-space control; "
+            "record the dataset with end-effector actions (ALOHA: aloha_3d control='ee')"
+        )
+
+    def validate_features(self) -> None:
+        """Checks the inputs 3DFA needs and prunes ``input_features`` to exactly those."""
+        feats = self.input_features
+        if keys.OBS_EE_POSE not in feats:
+            raise FlowMatchActorInputError(
+                f"3dfa needs {keys.OBS_EE_POSE!r} (8 per arm: xyz, quaternion wxyz, gripper) for its proprio history; "
+                f"input features are {sorted(feats)}"
+            )
+        ee_dim = feats[keys.OBS_EE_POSE].shape[-1]
+        if ee_dim % EE_POSE_PER_ARM:
+            raise FlowMatchActorInputError(
+                f"{keys.OBS_EE_POSE!r} must have 8 values per arm (xyz, quaternion wxyz, gripper); found {ee_dim}"
+            )
+        cams = self.camera_names()
+        if not cams:
+            raise FlowMatchActorInputError(
+                "3dfa needs at least one RGB-D camera: 'observation.images.<cam>' together with "
+                f"'observation.images.<cam>_depth'; input features are {sorted(feats)}"
+            )
+        keep = {keys.OBS_EE_POSE}
+        for cam in cams:
+            for key in (keys.rgb_key(cam), keys.depth_key(cam)):
+                if key not in feats:
+                    raise FlowMatchActorInputError(f"camera {cam!r}: missing input feature {key!r}")
+                keep.add(key)
+            calib = (keys.intrinsics_key(cam), keys.extrinsics_key(cam))
+            if all(k in feats for k in calib):
+                keep.update(calib)
+            elif self.calibration_file is None:
+                raise FlowMatchActorInputError(
+                    f"camera {cam!r} has no calibration: expected {calib[0]!r} (3x3) and {calib[1]!r} (4x4 "
+                    "world-from-camera, OpenCV) in the dataset, or --policy.calibration_file (see common/calibration.py)"
+                )
+        self.resolved_action_mode()
+        self.input_features = {k: v for k, v in feats.items() if k in keep}
+
+
+
+def _expected(mode: str, arms: int) -> str:
+    if mode == "delta_xyz":
+        return "4 dims (dx, dy, dz, gripper) and a single arm"
+    return f"{ACTION_PER_ARM[mode] * arms} dims ({arms} arm(s) x {ACTION_PER_ARM[mode]})"
