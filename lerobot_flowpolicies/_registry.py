@@ -6,6 +6,8 @@ REGISTERING_MODULES = (
     "lerobot_flowpolicies.envs.configs",
     "lerobot_flowpolicies.envs.processor_env3d",
     "lerobot_flowpolicies.common.processor_steps",
+    "lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor",
+    "lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor",
 )
 
 
