@@ -1,0 +1,168 @@
+"""`flowpolicies-bench`: the benchmark harness CLI (draccus, LeRobot style).
+
+    flowpolicies-bench run --config_path=configs/protocols/cpu-smoke.json [--field=value ...]
+    flowpolicies-bench report [--results_dir=docs/results]
+    flowpolicies-bench latency [--policies='[3dfdp_cpu]'] [--devices='[auto]']
+    flowpolicies-bench quickstart [--policy=auto] [--task=button-press-v3]
+    flowpolicies-bench flags configs/policies/diffusion_cpu.json [--dataset_root=DIR]
+    flowpolicies-bench machine
+
+Each subcommand's fields are the dataclass fields in ``bench/configs.py``; ``--config_path`` loads a
+JSON/YAML file of them first (a protocol preset), later flags override it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from lerobot_flowpolicies.bench.configs import LatencyConfig, QuickstartConfig, ReportConfig, RunConfig
+from lerobot_flowpolicies.bench.machine import REPO_ROOT
+
+SUBCOMMANDS = ("run", "report", "latency", "quickstart", "flags", "machine")
+
+
+def _parse(cls, args: list[str]):
+    import draccus
+
+    config_path = None
+    rest = []
+    for a in args:
+        if a.startswith("--config_path="):
+            config_path = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+    if config_path and not Path(config_path).exists() and (REPO_ROOT / config_path).exists():
+        config_path = str(REPO_ROOT / config_path)
+    return draccus.parse(config_class=cls, config_path=config_path, args=rest)
+
+
+def _readme_for(results_dir: Path) -> Path | None:
+    """Only the repository's own docs/results feeds the repository README (tests use tmp dirs)."""
+    if Path(results_dir).resolve() == (REPO_ROOT / "docs" / "results").resolve():
+        return REPO_ROOT / "README.md"
+    return None
+
+
+def cmd_run(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.report import generate
+    from lerobot_flowpolicies.bench.runner import Bench
+
+    cfg = _parse(RunConfig, args)
+    rows = Bench(cfg).run_all()
+    if cfg.report and not cfg.dry_run:
+        out = generate(cfg.results_dir, readme=_readme_for(cfg.results_dir))
+        print(f"tables: {out['table']}; plots: {[str(p) for p in out['plots']]}; README sections: {out['readme_sections']}")
+    return 0 if rows is not None else 1
+
+
+def cmd_report(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.report import generate
+
+    cfg = _parse(ReportConfig, args)
+    readme = Path(cfg.readme) if cfg.readme else None
+    out = generate(cfg.results_dir, cfg.table_path, cfg.plots_dir, readme, cfg.plots)
+    print(f"{out['n_success']} success rows, {out['n_latency']} latency rows -> {out['table']}")
+    for p in out["plots"]:
+        print(f"  plot {p}")
+    if readme is not None:
+        if out["readme_sections"]:
+            print(f"  regenerated README sections {out['readme_sections']} in {readme}")
+        else:
+            print(f"  {readme}: no <!-- results:start --> / <!-- speed:start --> markers found, left unchanged")
+    return 0
+
+
+def cmd_latency(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.latency import run_latency
+
+    cfg = _parse(LatencyConfig, args)
+    run_latency(cfg)
+    return 0
+
+
+def cmd_quickstart(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.presets import PRESET_DIR
+    from lerobot_flowpolicies.bench.runner import Bench
+
+    q = _parse(QuickstartConfig, args)
+    policy = q.policy
+    if policy == "auto":
+        policy = "3dfdp_cpu" if (PRESET_DIR / "3dfdp_cpu.json").exists() else "diffusion_cpu"
+    out = Path(q.output_dir).resolve()
+    cfg = RunConfig(
+        name="quickstart", policies=[policy], env=q.env, tasks=[q.task], n_demos=q.n_demos,
+        train_steps=q.train_steps, train_wall_s=q.train_wall_s if not q.train_steps else None,
+        batch_size=q.batch_size, n_eval_episodes=q.n_eval_episodes, eval_seed_start=q.eval_seed_start,
+        device=q.device, num_threads=q.num_threads, work_dir=out, results_dir=out / "results", report=False,
+    )
+    print(f"quickstart: {q.n_demos} scripted demos of {q.task} -> train {policy} "
+          f"({f'{q.train_steps} steps' if q.train_steps else f'{q.train_wall_s:.0f} s'}) -> {q.n_eval_episodes} eval episodes")
+    t0 = time.monotonic()
+    bench = Bench(cfg)
+    from lerobot_flowpolicies.bench.runner import plan_runs
+
+    run = plan_runs(cfg)[0]
+    row = bench.run_one(run)
+    wall = time.monotonic() - t0
+    videos = sorted((out / "runs" / run.run_id("quickstart") / "eval").glob("videos/**/*.mp4"))
+    print(f"\nsuccess rate: {100 * row['success_rate']:.0f}% over {row['n_eval_episodes']} episodes "
+          f"({row['train_steps']} training steps in {row['train_wall_s']:.0f} s)")
+    if videos:
+        print(f"eval video: {videos[0]}")
+    print(f"result: {bench.result_path(run)}\ntotal wall time: {wall / 60:.1f} min")
+    return 0
+
+
+def cmd_flags(args: list[str]) -> int:
+    """Print the lerobot-train flags a preset stands for (to use it without the harness)."""
+    from lerobot_flowpolicies.bench.presets import resolve_preset, select_input_features
+
+    if not args or args[0].startswith("--"):
+        print("usage: flowpolicies-bench flags <preset name or file> [--dataset_root=DIR]", file=sys.stderr)
+        return 2
+    preset = resolve_preset(args[0])
+    flags = [f"--policy.type={preset.policy_type}", *preset.policy_args()]
+    flags += [f"--{k}={v}" for k, v in preset.train_overrides.items()]
+    if preset.input_keys:
+        root = next((a.split("=", 1)[1] for a in args[1:] if a.startswith("--dataset_root=")), None)
+        if root is None:
+            print(f"# {preset.label} selects inputs {preset.input_keys} minus {preset.exclude_input_keys}: "
+                  "pass --dataset_root=DIR to print --policy.input_features", file=sys.stderr)
+        else:
+            info = json.loads((Path(root) / "meta" / "info.json").read_text())
+            feats = select_input_features(info["features"], preset.input_keys, preset.exclude_input_keys)
+            flags.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
+    print(" ".join(shlex.quote(f) for f in flags))
+    return 0
+
+
+def cmd_machine(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions
+
+    print(json.dumps({"machine": machine_info(), "commit": git_commit(), "versions": package_versions()}, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0
+    sub = argv[0] if not argv[0].startswith("--") else "run"
+    rest = argv[1:] if not argv[0].startswith("--") else argv
+    if sub not in SUBCOMMANDS:
+        print(f"unknown subcommand {sub!r}; expected one of {', '.join(SUBCOMMANDS)}", file=sys.stderr)
+        return 2
+    import lerobot_flowpolicies  # noqa: F401  (registers our env/policy types for parsing)
+
+    return globals()[f"cmd_{sub}"](rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

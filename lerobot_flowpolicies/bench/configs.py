@@ -1,0 +1,139 @@
+"""Draccus configs of the `flowpolicies-bench` subcommands.
+
+A protocol file (configs/protocols/*.json or .yaml) is simply a serialised ``RunConfig``: load it
+with ``--config_path=...`` and override any field on the command line, LeRobot-style.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_flowpolicies.bench.machine import REPO_ROOT
+
+
+@dataclass
+class RunConfig:
+    """`flowpolicies-bench run`: policies x (env, task) x seeds -> one success JSON per run."""
+
+    # Protocol name, recorded as `preset` in every result row (cpu-smoke, cpu, paper, custom).
+    name: str = "custom"
+    # Policy types (`diffusion`) or preset names/files (`diffusion_cpu`, `configs/policies/x.json`).
+    policies: list[str] = field(default_factory=lambda: ["diffusion_cpu"])
+    env: str = "metaworld_3d"
+    # Task names; Meta-World difficulty groups (easy, medium, hard, very_hard) expand to their tasks.
+    tasks: list[str] = field(default_factory=lambda: ["reach-v3"])
+    # Extra `--env.<k>=<v>` flags for recorder, eval (and intermediate evals), e.g. ["--env.episode_length=150"].
+    env_args: list[str] = field(default_factory=list)
+    # Training seeds (`lerobot-train --seed`); one run each.
+    seeds: list[int] = field(default_factory=lambda: [0])
+
+    # Demonstrations: episodes use seeds demo_seed_start .. demo_seed_start + n_demos - 1.
+    n_demos: int = 10
+    demo_seed_start: int = 0
+    scene_flow: bool = True
+    # Extra recorder flags (passed verbatim to flowpolicies-record).
+    record_args: list[str] = field(default_factory=list)
+
+    # Training budget. Set train_steps, train_epochs (steps = epochs * frames / batch) or train_wall_s
+    # (steps from a measured rate, see runner.py); with several set, the smallest budget wins.
+    train_steps: int | None = 1000
+    train_epochs: float | None = None
+    train_wall_s: float | None = None
+    batch_size: int = 32
+    num_workers: int = 0
+    log_freq: int = 10
+    # Periodic checkpoints (0: only the final one). Needed for curves and for a wall-clock hard stop.
+    save_freq: int = 0
+    # Steps measured to estimate steps/s when train_wall_s is set.
+    calibration_steps: int = 20
+    # Hard stop at train_wall_s * wall_tolerance: the run is interrupted and the latest periodic
+    # checkpoint is evaluated (recorded as `stopped_early`).
+    wall_tolerance: float = 1.25
+    # Extra lerobot-train flags, e.g. ["--policy.optimizer_lr=3e-4"] (win over presets).
+    train_args: list[str] = field(default_factory=list)
+
+    # Evaluation: seeds eval_seed_start .. eval_seed_start + n_eval_episodes - 1 (disjoint from demos).
+    n_eval_episodes: int = 50
+    eval_seed_start: int = 100_000
+    eval_batch_size: int = 1
+    # >0: also evaluate each periodic checkpoint on this many episodes (success-vs-step curve).
+    curve_eval_episodes: int = 0
+    eval_args: list[str] = field(default_factory=list)
+
+    device: str = "cpu"
+    # Threads per subprocess (OMP/MKL/torch); 0 leaves the libraries' default.
+    num_threads: int = 0
+    results_dir: Path = REPO_ROOT / "docs" / "results"
+    # Datasets, checkpoints, eval outputs and logs (reused on resume).
+    work_dir: Path = REPO_ROOT / "outputs" / "bench"
+    # Re-run runs whose result JSON exists (datasets and finished checkpoints are still reused).
+    force: bool = False
+    # Print the commands without running anything.
+    dry_run: bool = False
+    # Regenerate docs/results tables and plots after the runs.
+    report: bool = True
+    description: str = ""
+
+
+@dataclass
+class ReportConfig:
+    """`flowpolicies-bench report`: tables + plots from result JSONs, README sections between markers."""
+
+    results_dir: Path = REPO_ROOT / "docs" / "results"
+    # Markdown file that receives the merged tables (written whole).
+    table_path: Path | None = None  # default: <results_dir>/README.md
+    plots_dir: Path | None = None  # default: <results_dir>/plots
+    # README whose `<!-- results:start -->`/`<!-- speed:start -->` sections are regenerated; "" skips it.
+    readme: str = str(REPO_ROOT / "README.md")
+    plots: bool = True
+
+
+@dataclass
+class LatencyConfig:
+    """`flowpolicies-bench latency`: chunk / select_action latency, training throughput, parameters."""
+
+    # Our policies (types or presets); the baselines below are always measured alongside.
+    policies: list[str] = field(default_factory=list)
+    baselines: list[str] = field(default_factory=lambda: ["diffusion_cpu", "act_cpu"])
+    # The baseline every speedup is relative to.
+    reference: str = "diffusion_cpu"
+    env: str = "metaworld_3d"
+    task: str = "reach-v3"
+    env_args: list[str] = field(default_factory=list)
+    # Existing dataset root for features and stats; empty: record `n_demos` demos into work_dir.
+    dataset_root: str = ""
+    dataset_repo_id: str = "local/bench_latency"
+    n_demos: int = 2
+    # cpu, cuda, or "auto" (cpu, plus cuda when available).
+    devices: list[str] = field(default_factory=lambda: ["auto"])
+    batch_sizes: list[int] = field(default_factory=lambda: [1])
+    warmup: int = 3
+    iters: int = 20
+    # Training throughput measured at this batch size over `train_iters` optimizer steps (0 skips).
+    train_batch_size: int = 32
+    train_iters: int = 5
+    num_threads: int = 0
+    label: str = ""  # suffix of the output file names, e.g. "h100"
+    results_dir: Path = REPO_ROOT / "docs" / "results" / "latency"
+    work_dir: Path = REPO_ROOT / "outputs" / "bench"
+    seed: int = 0
+
+
+@dataclass
+class QuickstartConfig:
+    """`flowpolicies-bench quickstart`: record, train, evaluate one easy task on a CPU, with a video."""
+
+    # Preset to train; "auto": 3dfdp_cpu when it exists, else the diffusion baseline.
+    policy: str = "auto"
+    env: str = "metaworld_3d"
+    task: str = "button-press-v3"
+    n_demos: int = 5
+    train_steps: int | None = None  # default: from train_wall_s
+    train_wall_s: float | None = 600
+    batch_size: int = 32
+    n_eval_episodes: int = 5
+    eval_seed_start: int = 100_000
+    output_dir: Path = Path("outputs/quickstart")
+    device: str = "cpu"
+    num_threads: int = 0

@@ -1,0 +1,356 @@
+"""Inference latency, training throughput and parameter counts, ours against LeRobot's baselines.
+
+Every policy in one invocation sees the same observations (real env frames pushed through the env
+processor and the policy's own preprocessor, exactly as in lerobot-eval), in the same process, so
+the ratios are meaningful even on a shared machine where absolute times are noise.
+
+Measured per (policy, device, batch size):
+
+- ``chunk_ms``: the first ``select_action`` after ``reset()`` on a fresh observation, i.e. one
+  ``predict_action_chunk`` (all denoising steps) plus the queue bookkeeping; this is the policy's
+  reaction time. Calling ``predict_action_chunk`` directly is not uniform across policies (diffusion
+  stacks its observation history inside ``select_action``), so the public per-step API is timed.
+- ``select_action_ms_mean``: steady-state cost per env step over whole chunks (one chunk
+  prediction amortised over ``n_action_steps`` calls).
+- ``preprocess_ms_median``: the policy preprocessor on one raw env observation (point clouds from
+  depth, normalisation, device transfer).
+- training throughput: samples/s of forward + backward + optimizer step (data loading included,
+  ``num_workers=0``) at ``train_batch_size``; parameter counts.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from lerobot_flowpolicies.bench.configs import LatencyConfig, RunConfig
+from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions
+from lerobot_flowpolicies.bench.presets import PRESET_DIR, PolicyPreset, resolve_preset, select_input_features
+from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
+
+BASELINE_PRESETS = ("diffusion_cpu", "act_cpu")
+
+
+def discover_our_presets(preset_dir: Path = PRESET_DIR) -> list[str]:
+    """Every CPU preset in configs/policies that is not a built-in baseline (ours, as they land)."""
+    return sorted(p.stem for p in preset_dir.glob("*.json") if p.stem not in BASELINE_PRESETS)
+
+
+def _percentile(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    k = (len(xs) - 1) * q
+    lo, hi = int(k), min(int(k) + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+
+
+def build_policy_config(preset: PolicyPreset, dataset_features: dict, device: str):
+    """The PreTrainedConfig lerobot-train would build from this preset (same draccus parsing)."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    args = [a.replace("--policy.", "--", 1) for a in preset.policy_args()]
+    args += [f"--device={device}", "--push_to_hub=false"]
+    if preset.input_keys:
+        feats = select_input_features(dataset_features, preset.input_keys, preset.exclude_input_keys)
+        args.append(f"--input_features={json.dumps(feats)}")
+    cls = PreTrainedConfig.get_choice_class(preset.policy_type)
+    return draccus.parse(cls, args=args)
+
+
+def make_env_config(env_type: str, task: str, env_args: list[str]):
+    import draccus
+    from lerobot.envs.configs import EnvConfig
+
+    cls = EnvConfig.get_choice_class(env_type)
+    args = [f"--task={task}"] + [a.replace("--env.", "--", 1) for a in env_args]
+    return draccus.parse(cls, args=args)
+
+
+def collect_observations(env_cfg, n_envs: int, n_frames: int, seed: int) -> list[dict]:
+    """Raw lerobot-style observations (after preprocess_observation + task + env processor) from real rollouts."""
+    import numpy as np
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import preprocess_observation
+
+    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)
+    vec = next(iter(next(iter(envs.values())).values()))
+    env_pre, _ = env_cfg.get_env_processors()
+    rng = np.random.default_rng(seed)
+    frames = []
+    obs, _ = vec.reset(seed=[seed + i for i in range(n_envs)])
+    try:
+        for _ in range(n_frames):
+            o = preprocess_observation(obs)
+            try:
+                o["task"] = list(vec.call("task_description"))
+            except (AttributeError, NotImplementedError):
+                o["task"] = [""] * n_envs
+            frames.append(env_pre(o))
+            for _ in range(3):  # move a little so consecutive frames differ
+                act = rng.uniform(-1, 1, size=vec.action_space.shape).astype(np.float32)
+                obs, *_ = vec.step(act)
+    finally:
+        vec.close()
+    return frames
+
+
+def _slice(obs: dict, b: int) -> dict:
+    import torch
+
+    out = {}
+    for k, v in obs.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v[:b]
+        elif isinstance(v, (list, tuple)):
+            out[k] = list(v[:b])
+        else:
+            out[k] = v
+    return out
+
+
+@dataclass
+class Measured:
+    label: str
+    preset: PolicyPreset
+    device: str
+    batch_size: int
+    chunk_ms: list[float]
+    select_ms_mean: float
+    preprocess_ms: list[float]
+    n_action_steps: int | None
+    params: int
+    trainable_params: int
+    train_samples_per_s: float | None
+    train_batch_size: int | None
+
+
+def measure_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, batch_sizes: list[int],
+                   cfg: LatencyConfig) -> list[Measured]:
+    import torch
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    torch.manual_seed(cfg.seed)
+    pcfg = build_policy_config(preset, meta.features, device)
+    policy = make_policy(pcfg, ds_meta=meta)
+    policy.eval()
+    pre, post = make_pre_post_processors(policy_cfg=pcfg, dataset_stats=meta.stats)
+    params = sum(p.numel() for p in policy.parameters())
+    trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    n_action_steps = getattr(pcfg, "n_action_steps", None)
+    out = []
+    for b in batch_sizes:
+        pre_ms, processed = [], []
+        for f in frames:
+            raw = _slice(f, b)
+            _sync(device)
+            t0 = time.perf_counter()
+            processed.append(pre(raw))
+            _sync(device)
+            pre_ms.append(1e3 * (time.perf_counter() - t0))
+        chunk_ms = []
+        with torch.inference_mode():
+            for i in range(cfg.warmup + cfg.iters):
+                policy.reset()
+                obs = processed[i % len(processed)]
+                _sync(device)
+                t0 = time.perf_counter()
+                action = policy.select_action(dict(obs))
+                _sync(device)
+                if i >= cfg.warmup:
+                    chunk_ms.append(1e3 * (time.perf_counter() - t0))
+            post(action)  # the postprocessor must accept what the policy returns
+            policy.reset()
+            calls = max(1, (n_action_steps or 1)) * max(2, cfg.iters // 5)
+            _sync(device)
+            t0 = time.perf_counter()
+            for i in range(calls):
+                policy.select_action(dict(processed[i % len(processed)]))
+            _sync(device)
+            select_ms = 1e3 * (time.perf_counter() - t0) / calls
+        out.append(Measured(preset.label, preset, device, b, chunk_ms, select_ms, pre_ms[1:] or pre_ms,
+                            n_action_steps, params, trainable, None, None))
+    if cfg.train_iters > 0 and cfg.train_batch_size > 0:
+        sps = train_throughput(policy, pcfg, pre, meta, device, cfg)
+        for m in out:
+            m.train_samples_per_s, m.train_batch_size = sps, cfg.train_batch_size
+    del policy
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
+    return out
+
+
+def train_throughput(policy, pcfg, pre, meta, device: str, cfg: LatencyConfig) -> float:
+    """Samples/s of full optimizer steps (dataloading from the recorded dataset included)."""
+    import torch
+    from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
+
+    ds = LeRobotDataset(meta.repo_id, root=meta.root, delta_timestamps=resolve_delta_timestamps(pcfg, meta))
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0,
+                                         drop_last=False)
+    optimizer = pcfg.get_optimizer_preset().build(policy.get_optim_params())
+    policy.train()
+
+    def step(batch):
+        for k in meta.camera_keys:
+            if k in batch and batch[k].dtype == torch.uint8:
+                batch[k] = batch[k].float() / 255.0
+        batch = pre(batch)
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        if hasattr(policy, "update"):
+            policy.update()
+
+    it = iter(loader)
+
+    def next_batch():
+        nonlocal it
+        try:
+            return next(it)
+        except StopIteration:
+            it = iter(loader)
+            return next(it)
+
+    step(next_batch())  # warm-up (allocations, lazy modules)
+    _sync(device)
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(cfg.train_iters):
+        batch = next_batch()
+        n += len(batch["index"]) if "index" in batch else cfg.train_batch_size
+        step(batch)
+    _sync(device)
+    policy.eval()
+    return n / (time.perf_counter() - t0)
+
+
+def resolve_devices(devices: list[str]) -> list[str]:
+    import torch
+
+    out = []
+    for d in devices:
+        if d == "auto":
+            out.append("cpu")
+            if torch.cuda.is_available():
+                out.append("cuda")
+        elif d.startswith("cuda") and not torch.cuda.is_available():
+            raise RuntimeError(f"device {d!r} requested but torch sees no CUDA device")
+        else:
+            out.append(d)
+    return list(dict.fromkeys(out))
+
+
+def ensure_latency_dataset(cfg: LatencyConfig) -> tuple[str, Path]:
+    """An existing dataset (features + stats), else a tiny one recorded with flowpolicies-record."""
+    if cfg.dataset_root:
+        root = Path(cfg.dataset_root)
+        if not (root / "meta" / "info.json").exists():
+            raise FileNotFoundError(f"--dataset_root={root} is not a LeRobot dataset (no meta/info.json)")
+        return cfg.dataset_repo_id, root
+    from lerobot_flowpolicies.bench.runner import Bench
+
+    rc = RunConfig(name="latency", env=cfg.env, tasks=[cfg.task], env_args=cfg.env_args, n_demos=cfg.n_demos,
+                   work_dir=cfg.work_dir, num_threads=cfg.num_threads)
+    ds = Bench(rc).ensure_dataset(cfg.env, cfg.task)
+    return ds.repo_id, ds.root
+
+
+def run_latency(cfg: LatencyConfig) -> list[dict]:
+    import torch
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    ours = discover_our_presets() if cfg.policies in ([], ["auto"]) else list(cfg.policies)
+    specs = list(dict.fromkeys([*cfg.baselines, *ours]))
+    if cfg.reference not in specs:
+        specs.insert(0, cfg.reference)
+    presets = {s: resolve_preset(s) for s in specs}
+    repo_id, root = ensure_latency_dataset(cfg)
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    env_cfg = make_env_config(cfg.env, cfg.task, cfg.env_args)
+    frames = collect_observations(env_cfg, max(cfg.batch_sizes), n_frames=max(4, min(cfg.iters, 8)), seed=cfg.seed)
+
+    measured: list[Measured] = []
+    for device in resolve_devices(cfg.devices):
+        for spec, preset in presets.items():
+            print(f"latency: {preset.label} on {device} ...", flush=True)
+            measured += measure_policy(preset, meta, frames, device, cfg.batch_sizes, cfg)
+
+    ref = {(m.device, m.batch_size): m for m in measured if m.preset.spec == cfg.reference}
+    commit, machine, versions = git_commit(), machine_info(), package_versions()
+    stamp = dt.datetime.now().astimezone().isoformat(timespec="seconds")
+    rows = []
+    for m in measured:
+        base = ref[(m.device, m.batch_size)]
+        med = statistics.median(m.chunk_ms)
+        base_med = statistics.median(base.chunk_ms)
+        row = {
+            "kind": "latency",
+            "schema_version": SCHEMA_VERSION,
+            "policy": m.preset.policy_type,
+            "variant": m.preset.variant,
+            "config": m.preset.config,
+            "policy_label": m.label,
+            "device": m.device,
+            "batch_size": m.batch_size,
+            "chunk_ms_median": round(med, 3),
+            "chunk_ms_p90": round(_percentile(m.chunk_ms, 0.9), 3),
+            "chunk_ms_all": [round(x, 3) for x in m.chunk_ms],
+            "select_action_ms_mean": round(m.select_ms_mean, 3),
+            "n_action_steps": m.n_action_steps,
+            "preprocess_ms_median": round(statistics.median(m.preprocess_ms), 3),
+            "baseline": base.label,
+            "baseline_chunk_ms_median": round(base_med, 3),
+            "speedup": round(base_med / med, 4),
+            "baselines": {
+                o.label: {"chunk_ms_median": round(statistics.median(o.chunk_ms), 3),
+                          "ratio_to_this": round(statistics.median(o.chunk_ms) / med, 4)}
+                for o in measured if o.device == m.device and o.batch_size == m.batch_size and o.label != m.label
+                and o.preset.spec in cfg.baselines
+            },
+            "params": m.params,
+            "trainable_params": m.trainable_params,
+            "train_samples_per_s": round(m.train_samples_per_s, 3) if m.train_samples_per_s else None,
+            "train_batch_size": m.train_batch_size,
+            "warmup": cfg.warmup,
+            "iters": cfg.iters,
+            "num_threads": torch.get_num_threads() if m.device == "cpu" else None,
+            "env": cfg.env,
+            "task": cfg.task,
+            "dataset": repo_id,
+            "commit": commit,
+            "machine": machine,
+            "versions": versions,
+            "created": stamp,
+            "command": "flowpolicies-bench latency " + " ".join(_cli_of(cfg)),
+        }
+        suffix = f"_{safe_name(cfg.label)}" if cfg.label else ""
+        path = Path(cfg.results_dir) / f"latency__{safe_name(m.label)}__{m.device}__b{m.batch_size}{suffix}.json"
+        write_result(row, path)
+        rows.append(row)
+        print(f"  {m.label:>16} {m.device:>5} b={m.batch_size}: chunk {med:8.1f} ms (p90 {row['chunk_ms_p90']:.1f}), "
+              f"select_action {m.select_ms_mean:6.1f} ms, {m.params / 1e6:.2f}M params, "
+              f"speedup vs {base.label} {row['speedup']:.2f}x")
+    return rows
+
+
+def _cli_of(cfg: LatencyConfig) -> list[str]:
+    out = []
+    for name in ("policies", "baselines", "reference", "env", "task", "devices", "batch_sizes", "warmup", "iters",
+                 "train_batch_size", "train_iters", "num_threads"):
+        v = getattr(cfg, name)
+        out.append(f"--{name}={json.dumps(v) if isinstance(v, list) else v}")
+    return out

@@ -1,0 +1,532 @@
+"""The protocol loop: record (or reuse) demos -> lerobot-train -> lerobot-eval -> one result JSON per run.
+
+Everything goes through the real CLIs as subprocesses, so the harness measures exactly what a user
+gets. Resume rules (all state lives in ``work_dir``):
+
+- a dataset is reused when its ``<name>.done.json`` marker exists (written after the recorder exits 0);
+  an unmarked leftover folder is moved aside and recorded again;
+- a training run is reused when ``train_done.json`` exists; an unfinished one is moved aside and
+  retrained (its wall time would be meaningless);
+- an evaluation is reused when its ``eval_info.json`` exists;
+- a run is skipped when its result JSON exists with the same protocol fingerprint (``protocol_key``);
+  ``--force=true`` re-runs it (reusing the pieces above).
+
+Wall-clock budgets: a short calibration run measures steps/s and startup time on this machine, the
+real run gets ``--steps`` so that it ends at the budget with its LR schedule complete, and a
+watchdog interrupts it at ``budget * wall_tolerance``, falling back to the newest periodic checkpoint.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import logging
+import math
+import re
+import shlex
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_flowpolicies.bench.configs import RunConfig
+from lerobot_flowpolicies.bench.machine import REPO_ROOT, git_commit, machine_info, package_versions
+from lerobot_flowpolicies.bench.presets import PolicyPreset, cli_value, resolve_preset, select_input_features
+from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
+from lerobot_flowpolicies.bench.subproc import CommandResult, child_env, executable, run_command
+
+log = logging.getLogger("flowpolicies.bench")
+
+_METRIC = re.compile(r"([A-Za-z_][\w/.]*):(-?[\d.]+(?:e[-+]?\d+)?)([KMBTQ]?)\b")
+_SUFFIX = {"": 1, "K": 1e3, "M": 1e6, "B": 1e9, "T": 1e12, "Q": 1e15}
+
+
+class BenchError(RuntimeError):
+    pass
+
+
+@dataclass
+class RunSpec:
+    preset: PolicyPreset
+    env: str
+    task: str
+    seed: int
+
+    def run_id(self, protocol: str) -> str:
+        return "__".join(safe_name(x) for x in (protocol, self.preset.label, self.env, self.task, f"seed{self.seed}"))
+
+
+@dataclass
+class Dataset:
+    root: Path
+    repo_id: str
+    info: dict
+    record_command: str | None
+    record_wall_s: float | None
+
+
+@dataclass
+class TrainOutcome:
+    checkpoint: Path  # .../checkpoints/<step>/pretrained_model
+    steps: int
+    wall_s: float
+    commands: list[str]
+    stopped_early: bool = False
+    calibration: dict | None = None
+    metrics: dict = field(default_factory=dict)
+    checkpoints: list[tuple[int, Path]] = field(default_factory=list)
+    budget: dict = field(default_factory=dict)
+
+
+def expand_tasks(env: str, tasks: list[str]) -> list[str]:
+    """Meta-World difficulty groups and comma lists -> task names; other envs' names pass through."""
+    out: list[str] = []
+    for spec in tasks:
+        if env.startswith("metaworld"):
+            from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
+
+            out.extend(expand_metaworld_tasks(spec))
+        else:
+            out.extend(s.strip() for s in str(spec).split(",") if s.strip())
+    return list(dict.fromkeys(out))
+
+
+def plan_runs(cfg: RunConfig) -> list[RunSpec]:
+    presets = [resolve_preset(p) for p in cfg.policies]
+    tasks = expand_tasks(cfg.env, cfg.tasks)
+    return [RunSpec(p, cfg.env, t, s) for p in presets for t in tasks for s in cfg.seeds]
+
+
+def parse_train_metrics(line: str) -> dict[str, float]:
+    """`step:1K smpl:32K ... loss:0.123 flow_epe:0.01` -> floats (LeRobot's K/M suffixes expanded)."""
+    out = {}
+    for name, num, suffix in _METRIC.findall(line):
+        try:
+            out[name] = float(num) * _SUFFIX[suffix]
+        except ValueError:
+            continue
+    return out
+
+
+def list_checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
+    """(step, pretrained_model dir) of every complete checkpoint, oldest first."""
+    out = []
+    ckpt_root = train_dir / "checkpoints"
+    if not ckpt_root.is_dir():
+        return out
+    for d in ckpt_root.iterdir():
+        if d.is_symlink() or not d.is_dir():
+            continue
+        step_file = d / "training_state" / "training_step.json"
+        model = d / "pretrained_model"
+        if step_file.exists() and (model / "config.json").exists() and any(model.glob("*.safetensors")):
+            out.append((int(json.loads(step_file.read_text())["step"]), model))
+    return sorted(out)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.replace(path)
+
+
+def _move_aside(path: Path) -> None:
+    if path.exists():
+        dest = path.with_name(f"{path.name}.stale-{dt.datetime.now():%Y%m%d-%H%M%S}")
+        log.warning("moving unfinished %s aside to %s", path, dest)
+        shutil.move(str(path), str(dest))
+
+
+class Bench:
+    """Runs one protocol (``RunConfig``); each public step is idempotent and resumable."""
+
+    def __init__(self, cfg: RunConfig, show_progress: bool = True):
+        self.cfg = cfg
+        self.work = Path(cfg.work_dir)
+        self.results_dir = Path(cfg.results_dir)
+        self.env = child_env(cfg.num_threads)
+        self.show_progress = show_progress
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _bar(self, desc: str, total: int | None = None):
+        return tqdm(total=total, desc=desc, unit="", leave=True, disable=not self.show_progress, dynamic_ncols=True)
+
+    def _run(self, cmd: list[str], log_path: Path, desc: str, pattern: bytes | None = None, **kw) -> CommandResult:
+        if self.cfg.dry_run:
+            print(shlex.join(cmd))
+            return CommandResult(0, 0.0, False, log_path)
+        with self._bar(desc) as bar:
+            res = run_command(cmd, log_path, env=self.env, progress=bar, progress_pattern=pattern, **kw)
+        return res
+
+    def _fail(self, what: str, res: CommandResult) -> BenchError:
+        return BenchError(f"{what} failed (exit {res.returncode}); log {res.log_path}; last lines:\n{res.tail()}")
+
+    def result_path(self, run: RunSpec) -> Path:
+        return self.results_dir / f"{run.run_id(self.cfg.name)}.json"
+
+    def env_args(self) -> list[str]:
+        return list(self.cfg.env_args)
+
+    # -- 1. demonstrations ------------------------------------------------------------------------
+    def dataset_name(self, env: str, task: str) -> str:
+        flow = "" if self.cfg.scene_flow else "_noflow"
+        extra = ""
+        if self.cfg.env_args or self.cfg.record_args:  # different recording flags -> a different dataset
+            digest = hashlib.sha1(json.dumps(self.cfg.env_args + self.cfg.record_args).encode()).hexdigest()
+            extra = f"_{digest[:8]}"
+        return safe_name(f"{env}_{task}_n{self.cfg.n_demos}_s{self.cfg.demo_seed_start}{flow}{extra}")
+
+    def ensure_dataset(self, env: str, task: str) -> Dataset:
+        name = self.dataset_name(env, task)
+        root = self.work / "datasets" / name
+        marker = self.work / "datasets" / f"{name}.done.json"
+        repo_id = f"local/{name}"
+        cmd = [
+            executable("flowpolicies-record"),
+            f"--env.type={env}",
+            f"--env.task={task}",
+            *self.env_args(),
+            f"--num_episodes={self.cfg.n_demos}",
+            f"--seed_start={self.cfg.demo_seed_start}",
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            f"--scene_flow={cli_value(self.cfg.scene_flow)}",
+            *self.cfg.record_args,
+        ]
+        done = _read_json(marker)
+        if done is not None and (root / "meta" / "info.json").exists():
+            return Dataset(root, repo_id, json.loads((root / "meta" / "info.json").read_text()),
+                           done.get("command"), done.get("wall_s"))
+        if self.cfg.dry_run:
+            print(shlex.join(cmd))
+            return Dataset(root, repo_id, {"total_frames": 100 * self.cfg.n_demos, "features": {}}, shlex.join(cmd), None)
+        _move_aside(root)
+        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({self.cfg.n_demos} demos)")
+        if res.returncode != 0:
+            raise self._fail(f"recording {task}", res)
+        info = json.loads((root / "meta" / "info.json").read_text())
+        if info.get("total_episodes") != self.cfg.n_demos:
+            raise BenchError(
+                f"recorder wrote {info.get('total_episodes')} episodes to {root}, expected {self.cfg.n_demos}"
+            )
+        _write_json(marker, {"command": shlex.join(cmd), "wall_s": res.wall_s, "finished": dt.datetime.now().isoformat()})
+        return Dataset(root, repo_id, info, shlex.join(cmd), res.wall_s)
+
+    # -- 2. training ------------------------------------------------------------------------------
+    def train_command(self, run: RunSpec, ds: Dataset, out_dir: Path, steps: int, save_freq: int,
+                      log_freq: int, extra: list[str] = ()) -> list[str]:
+        p = run.preset
+        cmd = [
+            executable("lerobot-train"),
+            f"--policy.type={p.policy_type}",
+            *p.policy_args(),
+            f"--policy.device={self.cfg.device}",
+            "--policy.push_to_hub=false",
+        ]
+        if p.input_keys:
+            feats = select_input_features(ds.info.get("features", {}), p.input_keys, p.exclude_input_keys) if ds.info.get(
+                "features") else {}
+            cmd.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
+        train = {
+            "batch_size": self.cfg.batch_size,
+            "num_workers": self.cfg.num_workers,
+            **p.train_overrides,
+        }
+        cmd += [
+            f"--dataset.repo_id={ds.repo_id}",
+            f"--dataset.root={ds.root}",
+            f"--output_dir={out_dir}",
+            f"--steps={steps}",
+            f"--save_freq={save_freq}",
+            f"--log_freq={log_freq}",
+            f"--seed={run.seed}",
+            "--env_eval_freq=0",
+            "--wandb.enable=false",
+            *[f"--{k}={cli_value(v)}" for k, v in train.items()],
+            *self.cfg.train_args,
+            *extra,
+        ]
+        return cmd
+
+    def batch_size_for(self, run: RunSpec) -> int:
+        return int(run.preset.train_overrides.get("batch_size", self.cfg.batch_size))
+
+    def step_budget(self, run: RunSpec, ds: Dataset) -> int | None:
+        """Steps implied by train_steps / train_epochs (the smaller), None when neither is set."""
+        options = []
+        if self.cfg.train_steps:
+            options.append(int(self.cfg.train_steps))
+        if self.cfg.train_epochs:
+            frames = int(ds.info.get("total_frames", 0)) or 1
+            options.append(max(1, math.ceil(self.cfg.train_epochs * frames / self.batch_size_for(run))))
+        return min(options) if options else None
+
+    def calibrate(self, run: RunSpec, ds: Dataset, run_dir: Path) -> dict:
+        """Measure steps/s and startup seconds with a short real lerobot-train run (cached per run)."""
+        cached = _read_json(run_dir / "calibration.json")
+        if cached:
+            return cached
+        out = run_dir / "calibration"
+        if out.exists():
+            shutil.rmtree(out)
+        n = max(4, int(self.cfg.calibration_steps))
+        cmd = self.train_command(run, ds, out, n, 0, 1, ["--save_checkpoint=false"])
+        marks: list[tuple[int, float]] = []
+
+        def on_line(line: str, t: float):
+            m = re.search(r"Training:.*?(\d+)/(\d+) \[", line)
+            if m:
+                marks.append((int(m.group(1)), t))
+
+        res = self._run(cmd, run_dir / "calibration.log", f"calibrate {run.preset.label}", b"Training", on_line=on_line)
+        if res.returncode != 0:
+            raise self._fail(f"calibration training of {run.preset.label}", res)
+        if self.cfg.dry_run:
+            return {"steps_per_s": 1.0, "startup_s": 0.0, "wall_s": 0.0, "command": shlex.join(cmd)}
+        marks = [m for m in marks if m[0] >= 1]
+        first = next((m for m in marks if m[0] >= 2), None) or (marks[0] if marks else None)
+        last = marks[-1] if marks else None
+        if first is None or last is None or last[0] <= first[0]:
+            # No usable tqdm marks (e.g. tqdm disabled): whole run / steps, a pessimistic estimate.
+            rate, startup = n / res.wall_s, 0.0
+        else:
+            rate = (last[0] - first[0]) / max(1e-6, last[1] - first[1])
+            startup = max(0.0, first[1] - first[0] / rate)
+        # Startup also includes the exit (writing the final checkpoint): measure it from the wall.
+        startup = max(startup, res.wall_s - n / rate)
+        cal = {"steps_per_s": rate, "startup_s": startup, "steps": n, "wall_s": res.wall_s, "command": shlex.join(cmd)}
+        _write_json(run_dir / "calibration.json", cal)
+        shutil.rmtree(out, ignore_errors=True)
+        return cal
+
+    def train(self, run: RunSpec, ds: Dataset, run_dir: Path) -> TrainOutcome:
+        done = _read_json(run_dir / "train_done.json")
+        train_dir = run_dir / "train"
+        if done is not None:
+            ckpts = list_checkpoints(train_dir)
+            final = Path(done["checkpoint"])
+            if final.exists():
+                return TrainOutcome(final, done["steps"], done["wall_s"], done["commands"], done.get("stopped_early", False),
+                                    done.get("calibration"), done.get("metrics", {}), ckpts, done.get("budget", {}))
+        _move_aside(train_dir)
+        steps = self.step_budget(run, ds)
+        budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs, "wall_s": self.cfg.train_wall_s}
+        commands: list[str] = []
+        calibration = None
+        deadline = None
+        save_freq = int(self.cfg.save_freq)
+        if self.cfg.train_wall_s:
+            calibration = self.calibrate(run, ds, run_dir)
+            commands.append(calibration["command"])
+            usable = max(0.0, self.cfg.train_wall_s - calibration["startup_s"])
+            wall_steps = max(1, int(usable * calibration["steps_per_s"]))
+            steps = min(steps, wall_steps) if steps else wall_steps
+            deadline = self.cfg.train_wall_s * self.cfg.wall_tolerance
+            if save_freq <= 0:
+                save_freq = max(1, steps // 5)  # a fallback checkpoint for the hard stop
+        if not steps:
+            raise BenchError("no training budget: set train_steps, train_epochs or train_wall_s")
+        budget["resolved_steps"] = steps
+        log_freq = max(1, min(int(self.cfg.log_freq), steps))
+        cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
+        commands.append(shlex.join(cmd))
+        last_metrics: dict = {}
+
+        def on_line(line: str, t: float):
+            if " step:" in f" {line}" and "loss:" in line:
+                last_metrics.clear()
+                last_metrics.update(parse_train_metrics(line[line.find("step:"):]))
+
+        res = self._run(cmd, run_dir / "train.log", f"train {run.preset.label} {run.task} s{run.seed}", b"Training",
+                        on_line=on_line, deadline_s=deadline)
+        if self.cfg.dry_run:
+            return TrainOutcome(train_dir / "checkpoints" / "last" / "pretrained_model", steps, 0.0, commands,
+                                budget=budget)
+        ckpts = list_checkpoints(train_dir)
+        if res.returncode != 0 and not res.interrupted:
+            raise self._fail(f"lerobot-train of {run.run_id(self.cfg.name)}", res)
+        if not ckpts:
+            raise self._fail(f"lerobot-train of {run.run_id(self.cfg.name)} left no checkpoint", res)
+        final_step, final = ckpts[-1]
+        stopped = res.interrupted or final_step < steps
+        outcome = TrainOutcome(final, final_step, res.wall_s, commands, stopped, calibration, dict(last_metrics), ckpts, budget)
+        _write_json(run_dir / "train_done.json", {
+            "checkpoint": str(final), "steps": final_step, "wall_s": res.wall_s, "commands": commands,
+            "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics, "budget": budget,
+        })
+        return outcome
+
+    # -- 3. evaluation ----------------------------------------------------------------------------
+    def eval_command(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int) -> list[str]:
+        return [
+            executable("lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            f"--policy.device={self.cfg.device}",
+            f"--env.type={run.env}",
+            f"--env.task={run.task}",
+            *self.env_args(),
+            f"--eval.n_episodes={n_episodes}",
+            f"--eval.batch_size={min(self.cfg.eval_batch_size, n_episodes)}",
+            f"--eval.use_async_envs={cli_value(self.cfg.eval_batch_size > 1)}",
+            f"--seed={self.cfg.eval_seed_start}",
+            f"--output_dir={out_dir}",
+            *self.cfg.eval_args,
+        ]
+
+    def evaluate(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int, desc: str) -> tuple[dict, str, float]:
+        """(eval_info.json, command, wall seconds); reuses a finished evaluation."""
+        cmd = self.eval_command(run, checkpoint, out_dir, n_episodes)
+        info_path = out_dir / "eval_info.json"
+        if info_path.exists():
+            meta = _read_json(out_dir / "bench_eval.json") or {}
+            return json.loads(info_path.read_text()), shlex.join(cmd), meta.get("wall_s", float("nan"))
+        if self.cfg.dry_run:
+            print(shlex.join(cmd))
+            return {"overall": {"pc_success": 0.0, "n_episodes": n_episodes}}, shlex.join(cmd), 0.0
+        _move_aside(out_dir)
+        res = self._run(cmd, out_dir.parent / f"{out_dir.name}.log", desc, b"Stepping through eval batches")
+        if res.returncode != 0 or not info_path.exists():
+            raise self._fail(f"lerobot-eval of {checkpoint}", res)
+        _write_json(out_dir / "bench_eval.json", {"wall_s": res.wall_s, "command": shlex.join(cmd)})
+        return json.loads(info_path.read_text()), shlex.join(cmd), res.wall_s
+
+    # -- 4. one run -------------------------------------------------------------------------------
+    def protocol_key(self, run: RunSpec) -> dict:
+        """What must match for an existing result to count as this run (resume check)."""
+        c = self.cfg
+        return {
+            "n_demos": c.n_demos, "demo_seed_start": c.demo_seed_start, "scene_flow": c.scene_flow,
+            "train_steps": c.train_steps, "train_epochs": c.train_epochs, "train_wall_s": c.train_wall_s,
+            "batch_size": self.batch_size_for(run), "n_eval_episodes": c.n_eval_episodes,
+            "eval_seed_start": c.eval_seed_start, "env_args": list(c.env_args), "train_args": list(c.train_args),
+            "policy_overrides": run.preset.policy_overrides, "curve_eval_episodes": c.curve_eval_episodes,
+            "save_freq": c.save_freq,
+        }
+
+    def is_done(self, run: RunSpec) -> bool:
+        existing = _read_json(self.result_path(run))
+        return bool(existing) and not self.cfg.force and existing.get("protocol_key") == _jsonable(self.protocol_key(run))
+
+    def run_one(self, run: RunSpec) -> dict:
+        t0 = time.monotonic()
+        run_id = run.run_id(self.cfg.name)
+        run_dir = self.work / "runs" / run_id
+        ds = self.ensure_dataset(run.env, run.task)
+        outcome = self.train(run, ds, run_dir)
+        info, eval_cmd, eval_wall = self.evaluate(
+            run, outcome.checkpoint, run_dir / "eval", self.cfg.n_eval_episodes,
+            f"eval {run.preset.label} {run.task} ({self.cfg.n_eval_episodes} ep)")
+        overall = info.get("overall", {})
+        commands = ([ds.record_command] if ds.record_command else []) + outcome.commands + [eval_cmd]
+
+        curve = []
+        if self.cfg.curve_eval_episodes > 0:
+            for step, ckpt in outcome.checkpoints:
+                if ckpt == outcome.checkpoint:
+                    continue
+                c_info, c_cmd, _ = self.evaluate(
+                    run, ckpt, run_dir / f"eval_step{step:08d}", self.cfg.curve_eval_episodes,
+                    f"curve eval step {step}")
+                commands.append(c_cmd)
+                curve.append({"step": step, "success_rate": _rate(c_info), "n_episodes": c_info["overall"].get("n_episodes")})
+            curve.append({"step": outcome.steps, "success_rate": _rate(info), "n_episodes": overall.get("n_episodes")})
+
+        per_episode = [ep for t in info.get("per_task", []) for ep in _episodes(t)]
+        row = {
+            "kind": "success",
+            "schema_version": SCHEMA_VERSION,
+            "run_id": run_id,
+            "policy": run.preset.policy_type,
+            "variant": run.preset.variant,
+            "config": run.preset.config,
+            "policy_label": run.preset.label,
+            "env": run.env,
+            "task": run.task,
+            "preset": self.cfg.name,
+            "seed": run.seed,
+            "n_demos": self.cfg.n_demos,
+            "demo_seeds": [self.cfg.demo_seed_start, self.cfg.demo_seed_start + self.cfg.n_demos - 1],
+            "n_eval_episodes": int(overall.get("n_episodes", self.cfg.n_eval_episodes)),
+            "eval_seeds": [self.cfg.eval_seed_start, self.cfg.eval_seed_start + self.cfg.n_eval_episodes - 1],
+            "success_rate": _rate(info),
+            "avg_sum_reward": overall.get("avg_sum_reward"),
+            "avg_max_reward": overall.get("avg_max_reward"),
+            "episode_successes": per_episode or None,
+            "train_steps": outcome.steps,
+            "train_wall_s": round(outcome.wall_s, 2),
+            "train_budget": outcome.budget,
+            "stopped_early": outcome.stopped_early,
+            "calibration": outcome.calibration,
+            "batch_size": self.batch_size_for(run),
+            "train_metrics": outcome.metrics,
+            "eval_wall_s": round(eval_wall, 2) if eval_wall == eval_wall else None,
+            "eval_s_per_episode": overall.get("eval_ep_s"),
+            "record_wall_s": round(ds.record_wall_s, 2) if ds.record_wall_s else None,
+            "run_wall_s": round(time.monotonic() - t0, 2),
+            "curve": curve or None,
+            "dataset": {"repo_id": ds.repo_id, "total_episodes": ds.info.get("total_episodes"),
+                        "total_frames": ds.info.get("total_frames"), "fps": ds.info.get("fps")},
+            "videos": [_relative(p) for p in overall.get("video_paths", [])][:3],
+            "device": self.cfg.device,
+            "num_threads": self.cfg.num_threads or None,
+            "protocol_key": _jsonable(self.protocol_key(run)),
+            "commit": git_commit(),
+            "machine": machine_info(),
+            "versions": package_versions(),
+            "created": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "commands": commands,
+        }
+        if not self.cfg.dry_run:
+            write_result(row, self.result_path(run))
+        return row
+
+    def run_all(self) -> list[dict]:
+        runs = plan_runs(self.cfg)
+        rows = []
+        for i, run in enumerate(runs, 1):
+            rid = run.run_id(self.cfg.name)
+            if self.is_done(run):
+                print(f"[{i}/{len(runs)}] {rid}: done, skipping ({self.result_path(run)})")
+                rows.append(_read_json(self.result_path(run)))
+                continue
+            print(f"[{i}/{len(runs)}] {rid}")
+            row = self.run_one(run)
+            print(f"[{i}/{len(runs)}] {rid}: success {row['success_rate']:.2f} over {row['n_eval_episodes']} episodes "
+                  f"after {row['train_steps']} steps ({row['train_wall_s']:.0f} s training)")
+            rows.append(row)
+        return rows
+
+
+def _rate(info: dict) -> float:
+    pc = info.get("overall", {}).get("pc_success")
+    if pc is None or pc != pc:
+        raise BenchError(f"eval_info.json has no overall pc_success: {list(info.get('overall', {}))}")
+    return round(float(pc) / 100.0, 6)
+
+
+def _episodes(task_info: dict) -> list:
+    m = task_info.get("metrics", {})
+    return [bool(s) for s in m.get("successes", [])]
+
+
+def _relative(path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=str))
