@@ -1,0 +1,439 @@
+"""3D FlowMatch Actor (`--policy.type=3dfa`): hand-checked mechanisms, round trips, bad inputs, end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+import lerobot_flowpolicies  # noqa: F401  (registers 3dfa)
+from lerobot_flowpolicies.common import geometry, keys
+from lerobot_flowpolicies.common.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D
+from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
+    FlowMatchActor3DConfig,
+    FlowMatchActorInputError,
+)
+from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import (
+    FlowMatchActor3DPolicy,
+    density_biased_sampling,
+    depth_to_feature_grid,
+    euler_step,
+    integrate_delta_positions,
+    quaternion_to_6d,
+    rectified_flow_interpolate,
+    rot6d_to_quaternion,
+)
+
+torch.set_num_threads(1)
+H = 32  # synthetic image size: a 4x4 token grid per camera at stride 8
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------
+def make_features(cams, ee_dim, h=H, calibration=True):
+    f = {}
+    for c in cams:
+        f[keys.rgb_key(c)] = PolicyFeature(FeatureType.VISUAL, (3, h, h))
+        f[keys.depth_key(c)] = PolicyFeature(FeatureType.VISUAL, (1, h, h))
+        if calibration:
+            f[keys.intrinsics_key(c)] = PolicyFeature(FeatureType.STATE, (3, 3))
+            f[keys.extrinsics_key(c)] = PolicyFeature(FeatureType.STATE, (4, 4))
+    f[keys.OBS_EE_POSE] = PolicyFeature(FeatureType.STATE, (ee_dim,))
+    f[keys.OBS_STATE] = PolicyFeature(FeatureType.STATE, (4,))
+    f[keys.OBS_POINT_CLOUD] = PolicyFeature(FeatureType.STATE, (64, 6))
+    return f
+
+
+def small_config(cams=("front",), ee_dim=8, action_dim=4, calibration=True, **kw):
+    defaults = dict(
+        backbone="resnet18", backbone_num_stages=2, use_group_norm=True, embedding_dim=24, num_attn_heads=4,
+        num_cross_attn_layers=1, num_self_attn_layers=1, num_head_attn_layers=1, num_proprio_attn_layers=1,
+        horizon=4, n_action_steps=2, dropout=0.0, device="cpu",
+    )
+    defaults.update(kw)
+    cfg = FlowMatchActor3DConfig(**defaults)
+    cfg.input_features = make_features(cams, ee_dim, calibration=calibration)
+    cfg.output_features = {keys.ACTION: PolicyFeature(FeatureType.ACTION, (action_dim,))}
+    return cfg
+
+
+def action_stats(action_dim):
+    return {keys.ACTION: {"min": -torch.ones(action_dim), "max": torch.ones(action_dim)}}
+
+
+def camera_k(h=H):
+    return torch.tensor([[float(h), 0, h / 2], [0, float(h), h / 2], [0, 0, 1.0]])
+
+
+def synthetic_batch(cams, b=2, nhist=3, horizon=4, ee_dim=8, action_dim=4, calibration=True, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    batch = {}
+    for i, c in enumerate(cams):
+        batch[keys.rgb_key(c)] = torch.rand(b, nhist, 3, H, H, generator=g)
+        batch[keys.depth_key(c)] = 0.5 + torch.rand(b, nhist, 1, H, H, generator=g)
+        if calibration:
+            ext = torch.eye(4)
+            ext[0, 3] = 0.1 * i
+            batch[keys.intrinsics_key(c)] = camera_k().expand(b, nhist, 3, 3).clone()
+            batch[keys.extrinsics_key(c)] = ext.expand(b, nhist, 4, 4).clone()
+    ee = torch.rand(b, nhist, ee_dim, generator=g)
+    for arm in range(ee_dim // 8):  # unit quaternions
+        ee[..., arm * 8 + 3: arm * 8 + 7] = torch.nn.functional.normalize(ee[..., arm * 8 + 3: arm * 8 + 7], dim=-1)
+    batch[keys.OBS_EE_POSE] = ee
+    action = torch.rand(b, horizon, action_dim, generator=g) * 2 - 1
+    if action_dim % 8 == 0 and action_dim != 4:
+        for arm in range(action_dim // 8):
+            q = action[..., arm * 8 + 3: arm * 8 + 7]
+            q = torch.nn.functional.normalize(q, dim=-1)
+            action[..., arm * 8 + 3: arm * 8 + 7] = torch.where(q[..., :1] < 0, -q, q)  # w >= 0 (the double cover)
+            action[..., arm * 8 + 7] = action[..., arm * 8 + 7].abs()
+    batch[keys.ACTION] = action
+    batch["action_is_pad"] = torch.zeros(b, horizon, dtype=torch.bool)
+    return batch
+
+
+# ---------------------------------------------------------------------------------------------
+# 3D rotary encoding
+# ---------------------------------------------------------------------------------------------
+def test_rotary_hand_check_single_pair_per_axis():
+    """6 channels, 1 head: one pair per axis at frequency 1, so <R(a) e0, R(b) e0> = cos(a - b)."""
+    rope = RotaryPositionEncoding3D(6, 1)
+    q = torch.zeros(1, 1, 6)
+    q[..., 0] = 1.0
+    a, b = 0.3, 1.1
+    rq = rope.rotate(q, rope(torch.tensor([[[a, 0.0, 0.0]]])))
+    rk = rope.rotate(q, rope(torch.tensor([[[b, 0.0, 0.0]]])))
+    assert torch.allclose(rq[0, 0, :2], torch.tensor([math.cos(a), math.sin(a)]), atol=1e-6)
+    assert math.isclose(float((rq * rk).sum()), math.cos(a - b), abs_tol=1e-6)
+    # y only moves the second pair, z the third
+    ry = rope.rotate(torch.tensor([[[0, 0, 1.0, 0, 0, 0]]]), rope(torch.tensor([[[5.0, 0.5, -2.0]]])))
+    assert torch.allclose(ry[0, 0], torch.tensor([0, 0, math.cos(0.5), math.sin(0.5), 0, 0]), atol=1e-6)
+
+
+@pytest.mark.parametrize("d_model,heads", [(120, 8), (24, 4), (30, 3)])
+def test_rotary_attention_scores_invariant_to_common_translation(d_model, heads):
+    torch.manual_seed(0)
+    attn = RotaryMultiheadAttention(d_model, heads)
+    rope = RotaryPositionEncoding3D(d_model, heads)
+    x, y = torch.randn(2, 5, d_model), torch.randn(2, 7, d_model)
+    px, py = torch.rand(2, 5, 3), torch.rand(2, 7, 3)
+    shift = torch.tensor([0.7, -1.3, 2.1])
+    s0 = attn(x, y, y, rope, rope(px), rope(py), return_scores=True)
+    s1 = attn(x, y, y, rope, rope(px + shift), rope(py + shift), return_scores=True)
+    assert torch.allclose(s0, s1, atol=1e-4), float((s0 - s1).abs().max())
+    # ... but not to moving one side only: the encoding is really used
+    s2 = attn(x, y, y, rope, rope(px + shift), rope(py), return_scores=True)
+    assert (s0 - s2).abs().max() > 1e-2
+
+
+# ---------------------------------------------------------------------------------------------
+# scene tokens
+# ---------------------------------------------------------------------------------------------
+def test_density_sampling_picks_isolated_tokens():
+    cluster = torch.tensor([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1], [0.05, 0.05], [0.05, 0.0],
+                            [0.0, 0.05], [0.1, 0.05], [0.05, 0.1], [0.02, 0.02]])
+    isolated = torch.tensor([[5.0, 5.0], [-4.0, 3.0]])
+    feats = torch.cat([cluster[:4], isolated[:1], cluster[4:], isolated[1:]])[None]  # isolated at 4 and 11
+    idx, mask = density_biased_sampling(feats, 2, k=3)
+    assert sorted(idx[0].tolist()) == [4, 11] and mask.all()
+    # an invalid token is never picked, however isolated
+    valid = torch.ones(1, 12, dtype=torch.bool)
+    valid[0, 11] = False
+    idx, mask = density_biased_sampling(feats, 2, valid, k=3)
+    assert 11 not in idx[0].tolist() and 4 in idx[0].tolist() and mask.all()
+
+
+def test_depth_pooled_to_feature_grid_lifts_to_the_patch_centre():
+    """A fronto-parallel plane at 2 m: each token lands where its patch centre's ray meets the plane."""
+    k = camera_k(16)[None]
+    depth = torch.full((1, 1, 16, 16), 2.0)
+    grid, kg = depth_to_feature_grid(depth, k, (2, 2))
+    assert torch.allclose(grid, torch.full((1, 1, 2, 2), 2.0))
+    pts, ok = geometry.depth_to_world_points(grid[:, 0], kg, torch.eye(4)[None])
+    # top-left patch covers pixels 0..7, centre u = 3.5: x = (3.5 - 8) / 16 * 2
+    assert ok.all()
+    assert torch.allclose(pts[0, 0], torch.tensor([(3.5 - 8) / 16 * 2, (3.5 - 8) / 16 * 2, 2.0]), atol=1e-5)
+    # holes (0) are ignored by the pooling; an all-hole cell is invalid
+    depth[..., :8, :8] = 0.0
+    depth[..., 8, 8] = 0.0
+    grid, _ = depth_to_feature_grid(depth, k, (2, 2))
+    assert grid[0, 0, 0, 0] == 0 and torch.isclose(grid[0, 0, 1, 1], torch.tensor(2.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# actions
+# ---------------------------------------------------------------------------------------------
+def test_delta_integration_hand_computed():
+    start = torch.tensor([[1.0, 2.0, 3.0]])
+    deltas = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, -1.0]]])
+    expected = torch.tensor([[[1.01, 2.0, 3.0], [1.01, 2.01, 3.0], [1.02, 2.02, 2.99]]])
+    assert torch.allclose(integrate_delta_positions(start, deltas, 0.01), expected, atol=1e-6)
+
+
+def test_delta_mode_tokens_sit_where_the_deltas_lead():
+    policy = FlowMatchActor3DPolicy(small_config(), dataset_stats=action_stats(4))
+    model = policy.model
+    assert model.mode == "delta_xyz" and not model.use_rotation
+    action = torch.tensor([[[1.0, 0.0, 0.0, -1.0], [0.0, 1.0, 0.0, 1.0]]])
+    traj, grip = model.actions_to_trajectory(action)
+    assert torch.allclose(grip[0, :, 0, 0], torch.tensor([0.0, 1.0]))  # effort -1/1 -> BCE targets 0/1
+    ee_now = torch.tensor([[[0.1, 0.6, 0.2]]])
+    pos = model.token_positions(traj, ee_now)
+    assert torch.allclose(pos[0, :, 0], torch.tensor([[0.11, 0.6, 0.2], [0.11, 0.61, 0.2]]), atol=1e-6)
+
+
+def test_rotation_6d_round_trip():
+    q = torch.nn.functional.normalize(torch.randn(200, 4), dim=-1)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    back = rot6d_to_quaternion(quaternion_to_6d(q))
+    assert torch.allclose(back, q, atol=1e-5)
+    r6 = quaternion_to_6d(q)
+    assert torch.allclose(geometry.rotation_matrix_to_6d(geometry.rotation_6d_to_matrix(r6)), r6, atol=1e-5)
+
+
+def test_ee_quat_actions_round_trip_through_the_internal_trajectory():
+    cfg = small_config(cams=("front", "wrist"), ee_dim=16, action_dim=16)
+    stats = {keys.ACTION: {"min": torch.tensor([-0.5, -0.5, 0.0, -1, -1, -1, -1, 0] * 2),
+                           "max": torch.tensor([0.5, 0.5, 0.6, 1, 1, 1, 1, 1.0] * 2)}}
+    model = FlowMatchActor3DPolicy(cfg, dataset_stats=stats).model
+    assert model.mode == "ee_quat" and model.num_arms == 2
+    assert torch.allclose(model.pos_min, torch.tensor([-0.54, -0.54, -0.04]))  # 4 cm workspace margin
+    action = synthetic_batch(("front",), ee_dim=16, action_dim=16)[keys.ACTION]
+    action[..., 7] = action[..., 15] = 0.25
+    action[..., 0], action[..., 10] = -0.54, 0.64  # arm 0 x at the low bound, arm 1 z at the high bound
+    traj, grip = model.actions_to_trajectory(action)
+    assert traj.shape == (2, 4, 2, 9)
+    assert torch.allclose(traj[..., 0, 0], torch.tensor(-1.0)) and torch.allclose(traj[..., 1, 2], torch.tensor(1.0))
+    back = model.trajectory_to_actions(traj, torch.logit(grip))
+    assert torch.allclose(back, action, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# rectified flow
+# ---------------------------------------------------------------------------------------------
+def test_rectified_flow_target_and_euler_step():
+    x, eps = torch.tensor([[1.0, -2.0]]), torch.tensor([[3.0, 0.0]])
+    z, target = rectified_flow_interpolate(x, eps, torch.tensor([0.25]))
+    assert torch.allclose(z, torch.tensor([[1.5, -1.5]]))
+    assert torch.allclose(target, torch.tensor([[2.0, 2.0]]))
+    assert torch.allclose(euler_step(torch.tensor([1.0]), torch.tensor([2.0]), 1.0, 0.8), torch.tensor([0.6]))
+    # the straight-line field v = eps - x: 5 Euler steps from z_1 = eps land exactly on x
+    z = eps.clone()
+    for i in range(5):
+        z = euler_step(z, eps - x, 1 - i / 5, 1 - (i + 1) / 5)
+    assert torch.allclose(z, x, atol=1e-6)
+
+
+def test_generate_integrates_the_predicted_velocity_from_noise_to_data():
+    policy = FlowMatchActor3DPolicy(small_config(), dataset_stats=action_stats(4)).eval()
+    model = policy.model
+    batch = synthetic_batch(("front",))
+    target_traj, _ = model.actions_to_trajectory(batch[keys.ACTION])
+    noise = torch.randn_like(target_traj)
+    times = []
+
+    def oracle(traj, time_value, obs):
+        times.append(float(time_value[0]))
+        return noise - target_traj, torch.full(traj.shape[:-1] + (1,), 20.0)
+
+    model.denoise = oracle
+    out = model.generate(batch, noise=noise)
+    assert times == pytest.approx([1.0, 0.8, 0.6, 0.4, 0.2])
+    expected = batch[keys.ACTION].clone()
+    expected[..., 3] = 1.0  # gripper logit 20 -> the top of [-1, 1]
+    assert torch.allclose(out, expected, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# whole policy
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "cams,ee_dim,action_dim,noise_model",
+    [(("front",), 8, 4, "rectified_flow"), (("front", "wrist"), 16, 16, "rectified_flow"),
+     (("front",), 16, 20, "ddpm"), (("front",), 8, 4, "rectified_flow:fps")],
+)
+def test_forward_backward_and_inference(cams, ee_dim, action_dim, noise_model):
+    sampling = "fps" if noise_model.endswith(":fps") else "density"
+    noise_model = noise_model.split(":")[0]
+    cfg = small_config(cams, ee_dim, action_dim, noise_model=noise_model, scene_sampling=sampling,
+                       num_inference_steps=3 if noise_model == "ddpm" else None)
+    policy = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(action_dim))
+    assert keys.OBS_STATE not in cfg.input_features and keys.OBS_POINT_CLOUD not in cfg.input_features
+    batch = synthetic_batch(cams, ee_dim=ee_dim, action_dim=action_dim)
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and set(info) >= {"pos_l1", "gripper_bce"}
+    assert ("rot_l1" in info) == (action_dim != 4)
+    loss.backward()
+    grads = {n: p.grad for n, p in policy.named_parameters() if p.requires_grad}
+    for name in ("model.traj_encoder.weight", "model.position_head.2.weight", "model.gripper_head.2.weight",
+                 "model.backbone.fpn.layer_blocks.1.0.weight", "model.backbone.trunk.stem.0.weight",
+                 "model.cross_attn.layers.0.attn_adaln.modulation.1.weight",
+                 "model.cross_attn.layers.0.attn.k_proj.weight"):
+        assert grads[name] is not None and grads[name].abs().sum() > 0, name
+    assert all(g is None or torch.isfinite(g).all() for g in grads.values())
+    # AdaLN starts at zero (identity), so the time/proprio conditioning gets gradient from the 2nd step on
+    torch.optim.SGD(policy.parameters(), lr=0.1).step()
+    policy.zero_grad()
+    policy.forward(batch)[0].backward()
+    assert policy.model.proprio_mlp[0].weight.grad.abs().sum() > 0
+    assert policy.model.proprio_queries.weight.grad.abs().sum() > 0
+    policy.eval()
+    chunk = policy.predict_action_chunk(batch)
+    assert chunk.shape == (2, cfg.horizon, action_dim) and torch.isfinite(chunk).all()
+    # online use: unbatched-in-time observations, one action per call, a new chunk every n_action_steps
+    policy.reset()
+    obs = {k: (v[:, -1] if k != keys.ACTION else v) for k, v in batch.items() if k.startswith("observation.")}
+    actions = [policy.select_action(obs) for _ in range(3)]
+    assert all(a.shape == (2, action_dim) for a in actions)
+
+
+def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
+    cams = ("front", "wrist")
+    policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
+        keys.ACTION: {"min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
+                      "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2)}})
+    batch = synthetic_batch(cams, ee_dim=16, action_dim=16)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    for _ in range(2):  # move the weights (and GroupNorm/AdaLN) away from their init
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    policy.save_pretrained(tmp_path)
+    loaded = FlowMatchActor3DPolicy.from_pretrained(tmp_path).eval()
+    assert torch.equal(loaded.model.pos_min, policy.model.pos_min) and float(loaded.model.normalizer_ready) == 1
+    noise = torch.randn(2, 4, 2, 9)
+    a0 = policy.predict_action_chunk(batch, noise=noise)
+    a1 = loaded.predict_action_chunk(batch, noise=noise)
+    assert torch.equal(a0, a1)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["type"] == "3dfa" and keys.OBS_STATE not in cfg["input_features"]
+
+
+def test_preprocessor_batches_a_single_observation_and_converts_depth_to_metres():
+    from lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor import make_3dfa_pre_post_processors
+
+    cfg = small_config()
+    FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(4))
+    pre, post = make_3dfa_pre_post_processors(cfg, dataset_stats=action_stats(4))
+    names = [type(s).__name__ for s in pre.steps]
+    assert names[:2] == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep"]
+    single = {k: v[0, -1] for k, v in synthetic_batch(("front",)).items() if k.startswith("observation.")}
+    single[keys.depth_key("front")] = single[keys.depth_key("front")] * 1000.0  # millimetres, as LeRobot returns
+    out = pre(single)
+    assert out[keys.depth_key("front")].shape == (1, 1, H, H)
+    assert out[keys.OBS_EE_POSE].shape == (1, 8) and out[keys.intrinsics_key("front")].shape == (1, 3, 3)
+    assert 0.5 <= float(out[keys.depth_key("front")].min()) and float(out[keys.depth_key("front")].max()) <= 1.5
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input
+# ---------------------------------------------------------------------------------------------
+def test_joint_space_actions_are_rejected():
+    cfg = small_config(("front",), ee_dim=16, action_dim=14)
+    with pytest.raises(FlowMatchActorInputError, match=r"14 dims.*joint-space.*control='ee'"):
+        FlowMatchActor3DPolicy(cfg)
+    with pytest.raises(FlowMatchActorInputError, match="action_mode='ee_6d' expects 20 dims"):
+        FlowMatchActor3DPolicy(small_config(("front",), ee_dim=16, action_dim=16, action_mode="ee_6d"))
+
+
+def test_missing_calibration_and_depth_are_named():
+    with pytest.raises(FlowMatchActorInputError, match=r"camera 'front' has no calibration.*observation.intrinsics.front"):
+        FlowMatchActor3DPolicy(small_config(calibration=False))
+    policy = FlowMatchActor3DPolicy(small_config(), dataset_stats=action_stats(4))
+    batch = synthetic_batch(("front",))
+    no_k = {k: v for k, v in batch.items() if k != keys.extrinsics_key("front")}
+    with pytest.raises(FlowMatchActorInputError, match=r"missing calibration \['observation.extrinsics.front'\]"):
+        policy.forward(no_k)
+    no_depth = {k: v for k, v in batch.items() if k != keys.depth_key("front")}
+    with pytest.raises(FlowMatchActorInputError, match=r"missing 'observation.images.front_depth'.*metres"):
+        policy.forward(no_depth)
+    no_ee = {k: v for k, v in batch.items() if k != keys.OBS_EE_POSE}
+    with pytest.raises(FlowMatchActorInputError, match="observation.ee_pose"):
+        policy.forward(no_ee)
+
+
+def test_fixed_calibration_file_replaces_missing_calibration(tmp_path):
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps({"cameras": {"front": {"intrinsics": camera_k().tolist(),
+                                                      "world_from_camera": torch.eye(4).tolist()}}}))
+    policy = FlowMatchActor3DPolicy(small_config(calibration=False, calibration_file=str(path)),
+                                    dataset_stats=action_stats(4))
+    batch = synthetic_batch(("front",), calibration=False)
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+
+
+def test_bad_configs_fail_clearly():
+    with pytest.raises(ValueError, match="use_language"):
+        FlowMatchActor3DConfig(use_language=True)
+    with pytest.raises(ValueError, match="clip_rn50.*local file"):
+        FlowMatchActor3DPolicy(small_config(backbone="clip_rn50", use_group_norm=False))
+    with pytest.raises(ValueError, match="noise_model"):
+        FlowMatchActor3DConfig(noise_model="ddim")
+    with pytest.raises(RuntimeError, match="normaliser is unset"):
+        FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
+
+
+def test_cpu_presets_are_valid_configs():
+    from lerobot_flowpolicies.bench.presets import resolve_preset
+
+    for name in ("3dfa_cpu", "3dfa_cpu_ddpm"):
+        preset = resolve_preset(name)
+        assert preset.policy_type == "3dfa"
+        cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
+                                        for k, v in preset.policy_overrides.items()})
+        assert cfg.backbone_num_stages <= 4
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end through LeRobot's own entry points
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, tmp_path):
+    from safetensors.torch import load_file
+
+    from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+
+    out = tmp_path / "train"
+    run_cli([
+        "lerobot-train", "--policy.type=3dfa", "--dataset.repo_id=local/mw_test", f"--dataset.root={metaworld_dataset}",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=3", "--batch_size=2", "--num_workers=0",
+        "--save_freq=3", "--log_freq=1", f"--output_dir={out}", "--eval_freq=0", "--wandb.enable=false",
+        "--policy.backbone=resnet18", "--policy.backbone_num_stages=2", "--policy.use_group_norm=true",
+        "--policy.num_self_attn_layers=1", "--policy.horizon=8", "--policy.n_action_steps=4",
+    ])
+    ckpt = out / "checkpoints/last/pretrained_model"
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["type"] == "3dfa"
+    assert keys.depth_key("corner2") in cfg["input_features"] and keys.OBS_POINT_CLOUD not in cfg["input_features"]
+
+    eval_dir = tmp_path / "eval"
+    run_cli([
+        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10",
+        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
+    ])
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+    # reload: every parameter and buffer comes from the checkpoint (LeRobot loads with strict=False),
+    # and two loads give identical actions for the same noise on a real dataset sample
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    a = FlowMatchActor3DPolicy.from_pretrained(ckpt).eval()
+    b = FlowMatchActor3DPolicy.from_pretrained(ckpt).eval()
+    saved = load_file(str(ckpt / "model.safetensors"))
+    assert set(a.state_dict()) == set(saved)
+    assert float(a.model.normalizer_ready) == 1
+    pre, _ = make_pre_post_processors(a.config, pretrained_path=str(ckpt))
+    ds = LeRobotDataset("local/mw_test", root=metaworld_dataset)
+    item = ds[10]  # one unbatched frame, as a robot would send it: the preprocessor batches it
+    batch = pre(item)
+    noise = torch.randn(1, a.config.horizon, 1, 3)
+    assert torch.equal(a.predict_action_chunk(batch, noise=noise), b.predict_action_chunk(batch, noise=noise))
