@@ -404,7 +404,7 @@ def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, 
     run_cli([
         "lerobot-train", "--policy.type=3dfa", "--dataset.repo_id=local/mw_test", f"--dataset.root={metaworld_dataset}",
         "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=3", "--batch_size=2", "--num_workers=0",
-        "--save_freq=3", "--log_freq=1", f"--output_dir={out}", "--eval_freq=0", "--wandb.enable=false",
+        "--save_freq=3", "--log_freq=1", f"--output_dir={out}", "--wandb.enable=false",
         "--policy.backbone=resnet18", "--policy.backbone_num_stages=2", "--policy.use_group_norm=true",
         "--policy.num_self_attn_layers=1", "--policy.horizon=8", "--policy.n_action_steps=4",
     ])

@@ -1,0 +1,50 @@
+"""Shared fixtures: tests record their own small datasets; nothing touches the Hub."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+BIN = Path(sys.executable).parent
+
+# Small but real: drawer-open moves a body (the drawer), so scene flow is non-trivial.
+METAWORLD_TEST_TASK = "drawer-open-v3"
+METAWORLD_TEST_ENV_ARGS = [
+    "--env.type=metaworld_3d",
+    f"--env.task={METAWORLD_TEST_TASK}",
+    "--env.image_height=64",
+    "--env.image_width=64",
+    "--env.num_points=512",
+    "--env.episode_length=150",
+]
+
+
+def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict | None = None):
+    """Run one of the installed console scripts (lerobot-train, flowpolicies-record, ...) as users do."""
+    cmd = [str(BIN / args[0]), *args[1:]]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(
+            f"{' '.join(cmd)} exited {proc.returncode}\n--- stdout ---\n{proc.stdout[-4000:]}\n"
+            f"--- stderr ---\n{proc.stderr[-8000:]}"
+        )
+    return proc
+
+
+@pytest.fixture(scope="session")
+def metaworld_dataset(tmp_path_factory) -> Path:
+    """2 scripted drawer-open episodes at 64x64 with 512-point clouds and scene flow (repo local/mw_test)."""
+    root = tmp_path_factory.mktemp("datasets") / "mw_test"
+    run_cli(
+        ["flowpolicies-record", *METAWORLD_TEST_ENV_ARGS, "--num_episodes=2", "--seed_start=0",
+         "--dataset.repo_id=local/mw_test", f"--dataset.root={root}", "--scene_flow=true"]
+    )
+    return root

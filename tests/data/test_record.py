@@ -1,0 +1,118 @@
+"""The recorder writes a LeRobotDataset v3 that LeRobot itself loads, with every 3D key."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_flowpolicies.common import keys
+from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+
+
+@pytest.mark.slow
+def test_lerobot_loads_recorded_dataset(metaworld_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/mw_test", root=metaworld_dataset)
+    assert ds.num_episodes == 2
+    feats = ds.meta.features
+    assert feats[keys.depth_key("corner2")]["info"]["is_depth_map"] is True
+    item = ds[5]
+    assert item[keys.rgb_key("corner2")].shape == (3, 64, 64)
+    depth_mm = item[keys.depth_key("corner2")]
+    assert depth_mm.shape == (1, 64, 64)
+    valid = depth_mm[depth_mm > 0]
+    assert 100 < float(valid.median()) < 3000, "LeRobot returns depth in millimetres by default"
+    assert item[keys.OBS_POINT_CLOUD].shape == (512, 6)
+    assert item[keys.intrinsics_key("corner2")].shape == (3, 3)
+    assert item[keys.extrinsics_key("corner2")].shape == (4, 4)
+    assert item[keys.FLOW_DISPLACEMENTS].shape == (16, 100, 3)
+    assert item[keys.FLOW_VALID].shape == (16, 100)
+    rgb = item[keys.OBS_POINT_CLOUD][:, 3:]
+    assert 0.0 <= float(rgb.min()) and float(rgb.max()) <= 1.0
+    meta = json.loads((metaworld_dataset / "meta/flowpolicies_recording.json").read_text())
+    assert len(meta["episode_seeds"]) == 2 and 0 < meta["acceptance_rate"] <= 1
+
+
+@pytest.mark.slow
+def test_recorded_episode_regenerates_from_its_seed(metaworld_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_flowpolicies.data.record import load_recording_meta
+    from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+
+    meta = load_recording_meta(metaworld_dataset)
+    fields = {k: v for k, v in meta["env_config"].items() if k in MetaWorld3DEnvConfig.__dataclass_fields__}
+    env = MetaWorld3DEnvConfig(**fields).make_single_env()
+    ds = LeRobotDataset("local/mw_test", root=metaworld_dataset, episodes=[1])
+    cols = ds.hf_dataset.with_format("numpy")
+    obs, _ = env.reset(seed=int(np.asarray(cols["episode_seed"]).ravel()[0]))
+    for t in range(10):
+        np.testing.assert_allclose(obs["point_cloud"], np.asarray(cols[keys.OBS_POINT_CLOUD][t]), atol=1e-6)
+        np.testing.assert_allclose(obs["agent_pos"], np.asarray(cols[keys.OBS_STATE][t]), atol=1e-6)
+        obs, *_ = env.step(np.asarray(cols[keys.ACTION][t]))
+
+
+@pytest.mark.slow
+def test_lerobot_train_diffusion_and_eval_on_recorded_data(metaworld_dataset, tmp_path):
+    """LeRobot's built-in diffusion trains on our data and lerobot-eval runs it in metaworld_3d."""
+    features = json.dumps({
+        keys.OBS_STATE: {"type": "STATE", "shape": [4]},
+        keys.rgb_key("corner2"): {"type": "VISUAL", "shape": [3, 64, 64]},
+    })
+    out = tmp_path / "train"
+    run_cli([
+        "lerobot-train", "--policy.type=diffusion", "--policy.pretrained_backbone_weights=null",
+        "--dataset.repo_id=local/mw_test", f"--dataset.root={metaworld_dataset}", "--policy.device=cpu",
+        "--policy.push_to_hub=false", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
+        f"--output_dir={out}", "--wandb.enable=false", "--policy.down_dims=[32,64,128]",
+        "--policy.crop_shape=[56,56]", f"--policy.input_features={features}",
+    ])
+    ckpt = out / "checkpoints/last/pretrained_model"
+    assert (ckpt / "model.safetensors").is_file()
+    eval_dir = tmp_path / "eval"
+    run_cli([
+        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10",
+        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
+    ])
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+
+def test_unknown_task_fails_before_writing(tmp_path):
+    root = tmp_path / "ds"
+    proc = run_cli(
+        ["flowpolicies-record", "--env.type=metaworld_3d", "--env.task=drawer-opne-v3", "--num_episodes=1",
+         "--dataset.repo_id=local/bad", f"--dataset.root={root}"],
+        check=False, timeout=300,
+    )
+    assert proc.returncode != 0
+    assert "unknown Meta-World task or group 'drawer-opne-v3'" in proc.stderr
+    assert "drawer-open-v3" in proc.stderr  # the valid names are listed
+    assert not root.exists()
+
+
+def test_existing_root_is_not_overwritten(tmp_path):
+    root = tmp_path / "ds"
+    root.mkdir()
+    (root / "keep.txt").write_text("precious")
+    from lerobot_flowpolicies.data.record import RecordConfig, record
+    from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+
+    cfg = RecordConfig(env=MetaWorld3DEnvConfig(task="reach-v3"), num_episodes=1)
+    cfg.dataset.root = str(root)
+    with pytest.raises(FileExistsError, match="already exists; pass --overwrite=true"):
+        record(cfg)
+    assert (root / "keep.txt").read_text() == "precious"
+
+
+def test_env_processor_converts_depth_to_dataset_unit():
+    from lerobot_flowpolicies.envs.processor_env3d import Env3DObservationStep
+
+    step = Env3DObservationStep(cameras=["corner2"], depth_unit="mm")
+    obs = step.observation({"observation.depth.corner2": torch.full((2, 4, 5, 1), 0.5)})
+    assert obs[keys.depth_key("corner2")].shape == (2, 1, 4, 5)
+    assert torch.allclose(obs[keys.depth_key("corner2")], torch.tensor(500.0))
+    with pytest.raises(KeyError, match="observation.depth.front"):
+        Env3DObservationStep(cameras=["front"]).observation({})
