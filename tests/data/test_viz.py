@@ -1,0 +1,23 @@
+import pytest
+
+from tests.conftest import run_cli
+
+
+@pytest.mark.slow
+def test_viz_writes_rrd_and_png(metaworld_dataset, tmp_path):
+    run_cli(["flowpolicies-viz", "--repo_id=local/mw_test", f"--root={metaworld_dataset}", "--episode=1",
+             "--snapshot_frame=3", f"--output_dir={tmp_path}"], timeout=600)
+    rrd, png = tmp_path / "episode_1.rrd", tmp_path / "episode_1_frame_3.png"
+    assert rrd.stat().st_size > 10_000
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import rerun as rr  # the recording must be readable back, not just a file of bytes
+
+    if hasattr(rr, "dataframe"):
+        recording = rr.dataframe.load_recording(str(rrd))
+        assert "/world/point_cloud" in str(recording.schema())
+
+
+def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path):
+    proc = run_cli(["flowpolicies-viz", "--repo_id=local/mw_test", f"--root={metaworld_dataset}", "--episode=7",
+                    f"--output_dir={tmp_path}"], check=False, timeout=600)
+    assert proc.returncode != 0
