@@ -8,6 +8,10 @@ REGISTERING_MODULES = (
     "lerobot_flowpolicies.common.processor_steps",
     "lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor",
     "lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor",
+    "lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion",
+    "lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion",
+    "lerobot_flowpolicies.policies.h3dp.configuration_h3dp",
+    "lerobot_flowpolicies.policies.h3dp.processor_h3dp",
 )
 
 

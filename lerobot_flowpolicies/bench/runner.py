@@ -67,6 +67,11 @@ class Dataset:
     record_command: str | None
     record_wall_s: float | None
 
+    @property
+    def recording(self) -> dict:
+        """The recorder's own report (episode seeds used, rejected seeds, acceptance), if it wrote one."""
+        return _read_json(self.root / "meta" / "flowpolicies_recording.json") or {}
+
 
 @dataclass
 class TrainOutcome:
@@ -213,7 +218,8 @@ class Bench:
             print(shlex.join(cmd))
             return Dataset(root, repo_id, {"total_frames": 100 * self.cfg.n_demos, "features": {}}, shlex.join(cmd), None)
         _move_aside(root)
-        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({self.cfg.n_demos} demos)")
+        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({self.cfg.n_demos} demos)",
+                        b"recording")
         if res.returncode != 0:
             raise self._fail(f"recording {task}", res)
         info = json.loads((root / "meta" / "info.json").read_text())
@@ -222,7 +228,20 @@ class Bench:
                 f"recorder wrote {info.get('total_episodes')} episodes to {root}, expected {self.cfg.n_demos}"
             )
         _write_json(marker, {"command": shlex.join(cmd), "wall_s": res.wall_s, "finished": dt.datetime.now().isoformat()})
-        return Dataset(root, repo_id, info, shlex.join(cmd), res.wall_s)
+        ds = Dataset(root, repo_id, info, shlex.join(cmd), res.wall_s)
+        self.check_seeds(ds)
+        return ds
+
+    def check_seeds(self, ds: Dataset) -> None:
+        """Eval seeds must never coincide with a seed the recorder tried (accepted or rejected)."""
+        rec = ds.recording
+        tried = set(rec.get("episode_seeds", [])) | set(rec.get("rejected_seeds", []))
+        lo, hi = self.cfg.eval_seed_start, self.cfg.eval_seed_start + self.cfg.n_eval_episodes - 1
+        clash = sorted(s for s in tried if lo <= s <= hi)
+        if clash:
+            raise BenchError(
+                f"eval seeds {lo}..{hi} overlap demo seeds {clash[:5]} of {ds.root}: raise --eval_seed_start"
+            )
 
     # -- 2. training ------------------------------------------------------------------------------
     def train_command(self, run: RunSpec, ds: Dataset, out_dir: Path, steps: int, save_freq: int,
@@ -424,6 +443,7 @@ class Bench:
         run_id = run.run_id(self.cfg.name)
         run_dir = self.work / "runs" / run_id
         ds = self.ensure_dataset(run.env, run.task)
+        self.check_seeds(ds)
         outcome = self.train(run, ds, run_dir)
         info, eval_cmd, eval_wall = self.evaluate(
             run, outcome.checkpoint, run_dir / "eval", self.cfg.n_eval_episodes,
@@ -457,9 +477,12 @@ class Bench:
             "preset": self.cfg.name,
             "seed": run.seed,
             "n_demos": self.cfg.n_demos,
-            "demo_seeds": [self.cfg.demo_seed_start, self.cfg.demo_seed_start + self.cfg.n_demos - 1],
+            "demo_seeds": ds.recording.get("episode_seeds")
+            or [self.cfg.demo_seed_start, self.cfg.demo_seed_start + self.cfg.n_demos - 1],
+            "demo_acceptance_rate": ds.recording.get("acceptance_rate"),
             "n_eval_episodes": int(overall.get("n_episodes", self.cfg.n_eval_episodes)),
             "eval_seeds": [self.cfg.eval_seed_start, self.cfg.eval_seed_start + self.cfg.n_eval_episodes - 1],
+            "eval_seeds_note": "lerobot-eval --seed=S gives episode k the env seed S + k",
             "success_rate": _rate(info),
             "avg_sum_reward": overall.get("avg_sum_reward"),
             "avg_max_reward": overall.get("avg_max_reward"),

@@ -39,6 +39,15 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ])
 
 
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vector ``v`` by unit quaternion ``q`` (wxyz)."""
+    return quat_mul(quat_mul(q, np.concatenate([[0.0], v])), quat_conj(q))[1:]
+
+
 def axis_angle_quat(axis, degrees: float) -> np.ndarray:
     axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
     half = np.deg2rad(degrees) / 2.0
@@ -230,8 +239,7 @@ class InsertionExpert(AlohaWaypointExpert):
             Waypoint(160, peg + [0, 0, 0.01], rq, 1.0),
             Waypoint(200, peg + [0, 0, 0.01], rq, 0.0),
             Waypoint(270, m + [0.12, 0, 0], rq, 0.0),
-            Waypoint(330, m + [0.04, 0, 0], rq, 0.0),
-            Waypoint(400, m + [0.04, 0, 0], rq, 0.0),
+            Waypoint(400, m + [0.12, 0, 0], rq, 0.0),
         ]
         left = [
             Waypoint(0, l0, lq0, 0.0),
@@ -243,17 +251,34 @@ class InsertionExpert(AlohaWaypointExpert):
         ]
         return left, right
 
+    # peg centre's distance from the socket centre along the socket's axis: 0.12 at the socket's
+    # mouth, 0.10 when the peg's tip meets the pin
+    approach = ((250, 0.17), (290, 0.17), (350, 0.085))
+    _grasp = None
+
     def correct(self, env, t, action):
-        if t >= 250:
-            # Move the right ee so that the peg's centre sits on the socket's axis (y, z).
-            d = env.data
-            peg, socket = d.body("peg").xpos, d.body("socket").xpos
-            right_ee = env.ee_frame(1)[0]
-            err = socket[1:3] - peg[1:3]
-            action[8 + 1 : 8 + 3] = right_ee[1:3] + err + (action[8 + 1 : 8 + 3] - right_ee[1:3]) * 0.0
-            if t >= 300:
-                # push along x until the peg's tip reaches the pin (peg centre 0.09 m from the socket's)
-                action[8] = min(action[8], right_ee[0] + (socket[0] + 0.09 - peg[0]))
+        # Place the right ee so that the peg, as it is actually held, lies on the socket's axis as
+        # it is actually held, at a scheduled distance: a 6-DoF alignment from the true poses that
+        # absorbs any tilt or slip of either grasp.
+        if t < self.approach[0][0]:
+            return action
+        d = env.data
+        peg_pos, peg_q = d.body("peg").xpos.copy(), d.body("peg").xquat.copy()
+        sock_pos, sock_q = d.body("socket").xpos.copy(), d.body("socket").xquat.copy()
+        if t == self.approach[0][0] or self._grasp is None:
+            # peg pose in the right ee frame (the grasp), measured once: re-measuring it while the
+            # peg is pushed against the socket would feed the push back into the target
+            ee_pos, ee_q = env.ee_frame(1)
+            self._grasp = (rotate(quat_conj(ee_q), peg_pos - ee_pos), quat_mul(quat_conj(ee_q), peg_q))
+        grasp_p, grasp_q = self._grasp
+        (t0, d0), (t1, _), (t2, d2) = self.approach
+        dist = d0 if t <= t1 else d0 + min((t - t1) / (t2 - t1), 1.0) * (d2 - d0)
+        want_peg_p = sock_pos + rotate(sock_q, np.array([dist, 0.0, 0.0]))
+        want_ee_q = quat_mul(sock_q, quat_conj(grasp_q))
+        want_ee_p = want_peg_p - rotate(want_ee_q, grasp_p)
+        w = min((t - t0) / 30.0, 1.0)  # blend in from the scheduled pose
+        action[8:11] = (1 - w) * action[8:11] + w * want_ee_p
+        action[11:15] = slerp(action[11:15], want_ee_q, w)
         return action
 
 

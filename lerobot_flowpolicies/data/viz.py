@@ -35,11 +35,12 @@ def _cameras(features: dict) -> list[str]:
 
 def load_episode(repo_id: str, root: str | None, episode: int) -> tuple[dict, list[str], float]:
     """Columns of one episode as numpy arrays (depth in metres), its camera names and fps."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
+    total = LeRobotDatasetMetadata(repo_id, root=root).total_episodes
+    if not 0 <= episode < total:
+        raise ValueError(f"episode {episode} does not exist: {repo_id} has episodes 0..{total - 1}")
     ds = LeRobotDataset(repo_id, root=root, episodes=[episode], depth_output_unit="m")
-    if episode >= ds.meta.total_episodes:
-        raise ValueError(f"episode {episode} does not exist: the dataset has {ds.meta.total_episodes} episodes")
     cams = _cameras(ds.meta.features)
     if not cams:
         raise ValueError(f"{repo_id}: no camera calibration keys (observation.intrinsics.<cam>) in the dataset")

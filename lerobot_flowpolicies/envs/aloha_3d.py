@@ -15,17 +15,20 @@ weld's reference, so ``observation.ee_pose`` converges to the commanded ee actio
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
-import mujoco
-import numpy as np
-from gymnasium import spaces
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported (headless rendering)
 
-from lerobot_flowpolicies.common.geometry import point_cloud_numpy
-from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec
-from lerobot_flowpolicies.envs.cameras import CameraRig
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from lerobot_flowpolicies.common.geometry import point_cloud_numpy  # noqa: E402
+from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
+from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
 
 DT = 0.02  # 50 Hz control, as gym-aloha
 STATE_DIM = 14

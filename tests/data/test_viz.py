@@ -21,3 +21,4 @@ def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path):
     proc = run_cli(["flowpolicies-viz", "--repo_id=local/mw_test", f"--root={metaworld_dataset}", "--episode=7",
                     f"--output_dir={tmp_path}"], check=False, timeout=600)
     assert proc.returncode != 0
+    assert "episode 7 does not exist: local/mw_test has episodes 0..1" in proc.stderr

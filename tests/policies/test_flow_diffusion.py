@@ -251,7 +251,7 @@ def test_select_action_queues_observations_and_chunks():
     original = policy.predict_action_chunk
 
     def counting(batch, **kw):
-        calls.append({k: v.clone() for k, v in policy._queues.items() if k != "action" for v in [torch.stack(list(v), 1)]})
+        calls.append({k: torch.stack(list(q), dim=1).clone() for k, q in policy._queues.items() if k != "action"})
         return original(batch, **kw)
 
     policy.predict_action_chunk = counting
@@ -396,8 +396,7 @@ def test_preprocessor_keeps_point_cloud_metric_and_normalizes_state():
     cfg = small_config()
     FlowDiffusion3DPolicy(cfg)  # prunes features
     pre, post = make_3dfdp_pre_post_processors(cfg, _stats())
-    names = [s.registry_name if hasattr(s, "registry_name") else type(s).__name__ for s in pre.steps]
-    assert len(names) == 5
+    assert len(pre.steps) == 5  # rename, batch, batch 3D keys, device, normalizer
     cloud = torch.rand(N_POINTS, 6)
     out = pre({OBS_STATE: torch.ones(4), OBS_POINT_CLOUD: cloud})  # unbatched, as a real robot gives it
     assert out[OBS_POINT_CLOUD].shape == (1, N_POINTS, 6) and torch.equal(out[OBS_POINT_CLOUD][0], cloud)
@@ -489,14 +488,28 @@ def test_flow_viz_hook_writes_pngs_during_rollout(tmp_path):
 # -- presets --------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["3dfdp_cpu.json", "3dfdp_cpu_noflow.json"])
 def test_cpu_presets_are_valid_config_overrides(name):
-    preset = json.loads((REPO / "configs" / "policies" / name).read_text())
-    fields = {k.removeprefix("policy."): v for k, v in preset.items() if not k.startswith("_")}
-    assert fields.pop("type") == "3dfdp"
-    cfg = small_config(**{k: tuple(v) if isinstance(v, list) and k.endswith("dims") else v for k, v in fields.items()
-                          if k in FlowDiffusion3DConfig.__dataclass_fields__})
+    from lerobot_flowpolicies.bench.presets import load_preset_file
+
+    preset = load_preset_file(REPO / "configs" / "policies" / name)
+    assert preset.policy_type == "3dfdp"
+    fields = preset.policy_overrides
     unknown = set(fields) - set(FlowDiffusion3DConfig.__dataclass_fields__)
     assert not unknown, f"{name} sets unknown fields {unknown}"
-    FlowDiffusion3DPolicy(cfg)
+    # the preset at full size (1024 points, 100 queries) builds and trains one step
+    cfg = FlowDiffusion3DConfig(
+        device="cpu",
+        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
+                        OBS_POINT_CLOUD: PolicyFeature(FeatureType.STATE, (1024, 6))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
+    )
+    policy = FlowDiffusion3DPolicy(cfg)
+    cloud = torch.rand(2, 2, 1024, 6)
+    batch = {OBS_STATE: torch.randn(2, 2, 4), OBS_POINT_CLOUD: cloud, "action": torch.rand(2, 16, 4) * 2 - 1,
+             FLOW_QUERY_POINTS: cloud[:, :, :100, :3], FLOW_DISPLACEMENTS: torch.zeros(2, 2, 16, 100, 3),
+             FLOW_VALID: torch.ones(2, 2, 16, 100)}
+    loss, _ = policy.forward(batch)
+    loss.backward()
 
 
 # -- end to end with the real entry points ---------------------------------------------------
