@@ -163,14 +163,25 @@ class MetaWorld3DEnv(gym.Env):
 
     # -- gym API ------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
-        self._ensure_env()
         super().reset(seed=seed)
-        if seed is not None:
-            self._env.seed(seed)
-        raw_obs, _ = self._env.reset()
+        raw_obs = self.reset_physics(seed)
         return self._observe(raw_obs), {"is_success": False, "task": self.task}
 
     def step(self, action: np.ndarray):
+        raw_obs, reward, terminated, truncated, info = self.step_physics(action)
+        return self._observe(raw_obs), reward, terminated, truncated, info
+
+    def reset_physics(self, seed: int | None = None) -> np.ndarray:
+        """Reset without rendering (expert acceptance, benchmarks); returns Meta-World's 39-D state."""
+        self._ensure_env()
+        if seed is not None:
+            self._env.seed(seed)
+        raw_obs, _ = self._env.reset()
+        self.last_raw_obs = raw_obs
+        return raw_obs
+
+    def step_physics(self, action: np.ndarray):
+        """One control step without rendering: (39-D state, reward, terminated, truncated, info)."""
         self._ensure_env()
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (ACTION_DIM,):
@@ -179,10 +190,11 @@ class MetaWorld3DEnv(gym.Env):
                 f"got shape {action.shape}"
             )
         raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self.last_raw_obs = raw_obs
         is_success = bool(info.get("success", 0))
         truncated = self._env.curr_path_length >= self._max_episode_steps
         info = {**info, "task": self.task, "is_success": is_success}
-        return self._observe(raw_obs), float(reward), is_success, truncated and not is_success, info
+        return raw_obs, float(reward), is_success, truncated and not is_success, info
 
     def render(self) -> np.ndarray:
         self._ensure_env()
