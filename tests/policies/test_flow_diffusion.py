@@ -521,7 +521,7 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
     run_cli([
         "lerobot-train", "--policy.type=3dfdp", "--dataset.repo_id=local/mw_test", f"--dataset.root={metaworld_dataset}",
         "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=2", "--batch_size=2", "--num_workers=0",
-        "--save_freq=2", "--log_freq=1", f"--output_dir={out}", "--eval_freq=0", "--wandb.enable=false",
+        "--save_freq=2", "--log_freq=1", f"--output_dir={out}", "--wandb.enable=false",
         "--policy.down_dims=[32,64]", "--policy.flow_transformer_dim=32", "--policy.flow_transformer_layers=1",
         "--policy.flow_transformer_heads=4", "--policy.num_inference_steps=2", "--policy.n_groups=4",
         "--policy.action_flow_source=predicted",
