@@ -10,7 +10,8 @@ slips do not spoil an episode.
 ``control="joint"``: at ``reset`` the expert runs the same script in an internal ``control="ee"``
 copy of the env with the same seed (no rendering), records the arm joints reached after every
 step and the gripper commands, and ``act`` returns those 14-D joint targets step by step — the
-ACT recipe for joint-space demonstrations. Episodes whose ee rollout fails still replay; the
+ACT recipe for joint-space demonstrations, plus an inverse-dynamics feed-forward offset that the
+weak joint servos need to follow the recorded motion (see ``joint_plan``). Episodes whose ee rollout fails still replay; the
 recorder keeps only successful ones.
 """
 
@@ -150,25 +151,51 @@ class AlohaWaypointExpert(ScriptedExpert):
         return self.correct(env, t, action)
 
     def joint_plan(self, env, seed: int) -> tuple[np.ndarray, bool]:
-        """Run the ee script with ``seed`` in an internal ee env; return (T, 14) joint targets."""
-        from lerobot_flowpolicies.envs.aloha_3d import Aloha3DEnv
+        """Run the ee script with ``seed`` in an internal ee env; return (T, 14) joint targets.
+
+        Target at step t = arm joints reached after ee step t + feed-forward torque / kp, the torque
+        coming from inverse dynamics of the recorded motion in the joint scene (gravity, inertia
+        and the joints' 30-60 N m dry friction; contacts off). The joint scene's position servos
+        are weak (kp 10-20 on the wrist), so replaying the bare joint positions lags the ee rollout
+        by ~1 cm and only ~7% of insertions succeed; with the feed-forward the replay stays within
+        a few mm. Grippers: the commanded normalized opening, as in ACT's recipe.
+        """
+        import mujoco
+
+        from lerobot_flowpolicies.envs.aloha_3d import DT, Aloha3DEnv, _assets_dir
 
         sim = getattr(self, "_ee_sim", None)
         if sim is None or sim.task != env.task:
             sim = Aloha3DEnv(env.task, control="ee", cameras=(env.cameras[0],), image_height=8, image_width=8,
                              episode_length=env._max_episode_steps)
             self._ee_sim = sim
+            inv_model = mujoco.MjModel.from_xml_path(str(_assets_dir() / sim.spec_.joint_xml))
+            inv_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+            self._inverse = (inv_model, mujoco.MjData(inv_model), inv_model.actuator_gainprm[:, 0].copy())
         sim.reset_physics(seed)
         self._plan_from(sim, seed)
-        plan, success = [], False
+        plan, qpos, qvel, success = [], [], [], False
         for t in range(env._max_episode_steps):
             reward = sim.step_physics(self.ee_action(sim, t))
             success = success or reward == 4
             q = sim.qpos14()
-            g = sim.gripper_ctrl()
-            q[6], q[13] = g[0], g[1]  # the commanded gripper, not the (blocked) finger position
+            q[6], q[13] = sim.gripper_ctrl()  # the commanded gripper, not the (blocked) finger position
             plan.append(q)
-        return np.stack(plan), success
+            qpos.append(sim.data.qpos[:16].copy())
+            qvel.append(sim.data.qvel[:16].copy())
+        plan, qpos, qvel = np.stack(plan), np.stack(qpos), np.stack(qvel)
+        qacc = np.gradient(qvel, DT, axis=0)
+        model, data, kp = self._inverse
+        arm16 = np.r_[0:6, 8:14]  # arm dofs / actuators in the joint scene
+        arm14 = np.r_[0:6, 7:13]  # the same joints in the 14-D action
+        for t in range(len(plan)):
+            data.qpos[:] = model.qpos0
+            data.qvel[:] = 0.0
+            data.qacc[:] = 0.0
+            data.qpos[:16], data.qvel[:16], data.qacc[:16] = qpos[t], qvel[t], qacc[t]
+            mujoco.mj_inverse(model, data)
+            plan[t, arm14] += data.qfrc_inverse[arm16] / kp[arm16]
+        return plan, success
 
 
 class TransferCubeExpert(AlohaWaypointExpert):
@@ -232,20 +259,22 @@ class InsertionExpert(AlohaWaypointExpert):
         lq0, rq0 = start[3:7], start[11:15]
         rq = quat_mul(rq0, axis_angle_quat([0, 1, 0], -60))
         lq = quat_mul(lq0, axis_angle_quat([0, 1, 0], 60))
+        # grasp with the grippers turned towards the objects (reach), carry them back square
+        rq_pick, lq_pick = quat_mul(yaw_towards(1, peg), rq), quat_mul(yaw_towards(0, socket), lq)
         m = self.meet
         right = [
             Waypoint(0, r0, rq0, 0.0),
-            Waypoint(110, peg + [0, 0, 0.08], rq, 1.0),
-            Waypoint(160, peg + [0, 0, 0.01], rq, 1.0),
-            Waypoint(200, peg + [0, 0, 0.01], rq, 0.0),
+            Waypoint(110, peg + [0, 0, 0.08], rq_pick, 1.0),
+            Waypoint(160, peg + [0, 0, 0.01], rq_pick, 1.0),
+            Waypoint(200, peg + [0, 0, 0.01], rq_pick, 0.0),
             Waypoint(270, m + [0.12, 0, 0], rq, 0.0),
             Waypoint(400, m + [0.12, 0, 0], rq, 0.0),
         ]
         left = [
             Waypoint(0, l0, lq0, 0.0),
-            Waypoint(110, socket + [0, 0, 0.08], lq, 1.0),
-            Waypoint(160, socket + [0, 0, -0.002], lq, 1.0),
-            Waypoint(200, socket + [0, 0, -0.002], lq, 0.0),
+            Waypoint(110, socket + [0, 0, 0.08], lq_pick, 1.0),
+            Waypoint(160, socket + [0, 0, -0.002], lq_pick, 1.0),
+            Waypoint(200, socket + [0, 0, -0.002], lq_pick, 0.0),
             Waypoint(270, m + [-0.08, 0, 0], lq, 0.0),
             Waypoint(400, m + [-0.08, 0, 0], lq, 0.0),
         ]
