@@ -204,12 +204,18 @@ def test_ee_quat_actions_round_trip_through_the_internal_trajectory():
     assert torch.allclose(model.pos_min, torch.tensor([-0.54, -0.54, -0.04]))  # 4 cm workspace margin
     action = synthetic_batch(("front",), ee_dim=16, action_dim=16)[keys.ACTION]
     action[..., 7] = action[..., 15] = 0.25
+    for arm in range(2):  # inside the demonstrated box
+        action[..., arm * 8: arm * 8 + 2] *= 0.5
+        action[..., arm * 8 + 2] = action[..., arm * 8 + 2].abs() * 0.6
     action[..., 0], action[..., 10] = -0.54, 0.64  # arm 0 x at the low bound, arm 1 z at the high bound
     traj, grip = model.actions_to_trajectory(action)
     assert traj.shape == (2, 4, 2, 9)
     assert torch.allclose(traj[..., 0, 0], torch.tensor(-1.0)) and torch.allclose(traj[..., 1, 2], torch.tensor(1.0))
     back = model.trajectory_to_actions(traj, torch.logit(grip))
     assert torch.allclose(back, action, atol=1e-5)
+    # sampled positions beyond the box (+ margin) are clamped to it
+    traj[0, 0, 0, 0] = 3.0
+    assert torch.isclose(model.trajectory_to_actions(traj, torch.logit(grip))[0, 0, 0], model.pos_max[0])
 
 
 # ---------------------------------------------------------------------------------------------

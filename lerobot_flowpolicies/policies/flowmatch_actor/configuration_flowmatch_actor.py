@@ -74,6 +74,8 @@ class FlowMatchActor3DConfig(PreTrainedConfig):
         through the rotary encoding) adds a linear embedding of each history pose's 6D rotation + gripper.
       - Language conditioning is not available (``use_language`` must stay false): it needs a CLIP text
         encoder, which is never downloaded.
+      - Sampled positions (delta mode: deltas) are clamped to the normalised [-1, 1] box, i.e. the
+        demonstrated range plus the margin (``clamp_to_workspace``); the authors do not clamp.
       - No image/point augmentation (the authors use random affine + resized crops).
     """
 
@@ -104,6 +106,7 @@ class FlowMatchActor3DConfig(PreTrainedConfig):
     delta_action_scale: float = 0.01  # metres per delta-action unit (Meta-World mocap)
     gripper_range: list[float] | None = None  # None: [-1, 1] for delta_xyz, [0, 1] for ee_*
     workspace_margin: float = 0.04  # metres added to the action position min/max
+    clamp_to_workspace: bool = True  # clamp sampled positions (deltas) to that normalised [-1, 1] box
     delta_margin_fraction: float = 0.05
 
     # Scene encoder.

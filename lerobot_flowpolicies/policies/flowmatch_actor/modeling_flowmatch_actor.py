@@ -254,7 +254,10 @@ class FlowMatchActor3DModel(nn.Module):
     def trajectory_to_actions(self, traj: Tensor, grip_logit: Tensor) -> Tensor:
         lo, hi = self.gripper_lo_hi
         grip = lo + torch.sigmoid(grip_logit) * (hi - lo)
-        pos = self.unnormalize_pos(traj[..., :3])
+        norm_pos = traj[..., :3]
+        if self.config.clamp_to_workspace:  # never command beyond the demonstrated range + margin
+            norm_pos = norm_pos.clamp(-1.0, 1.0)
+        pos = self.unnormalize_pos(norm_pos)
         if self.mode == "delta_xyz":
             parts = [pos]
         elif self.mode == "ee_quat":
