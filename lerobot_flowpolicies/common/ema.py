@@ -1,0 +1,48 @@
+"""Exponential moving average of a module's weights (Diffusion Policy / DP3's `EMAModel` schedule).
+
+Kept as a frozen submodule of the policy, so `save_pretrained` writes the averaged weights next to the
+online ones and `from_pretrained` restores both (inference uses the average, resuming training the
+online copy). Call `update(model)` after every optimizer step, i.e. from `PreTrainedPolicy.update()`.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+
+class EMA(nn.Module):
+    """decay(step) = 1 - (1 + step / inv_gamma) ** -power, clamped to [min_decay, max_decay].
+
+    With power 0.75 the average follows the online weights closely for the first few hundred steps
+    (decay ~0.99 at step 500) and only later becomes long-memory, which matters for short CPU runs.
+    """
+
+    def __init__(self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, min_decay: float = 0.0,
+                 max_decay: float = 0.9999):
+        super().__init__()
+        self.averaged = copy.deepcopy(model).requires_grad_(False)
+        self.power, self.inv_gamma, self.min_decay, self.max_decay = power, inv_gamma, min_decay, max_decay
+        self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+
+    def decay(self) -> float:
+        """Decay for the next update; the first update (step 0) copies the weights."""
+        step = int(self.num_updates)
+        if step <= 0:
+            return 0.0
+        value = 1.0 - (1.0 + step / self.inv_gamma) ** -self.power
+        return max(self.min_decay, min(value, self.max_decay))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        self.num_updates += 1
+        for avg, new in zip(self.averaged.parameters(), model.parameters(), strict=True):
+            if new.requires_grad:
+                avg.mul_(d).add_(new.detach().to(avg.dtype), alpha=1.0 - d)
+            else:
+                avg.copy_(new)
+        for avg, new in zip(self.averaged.buffers(), model.buffers(), strict=True):
+            avg.copy_(new)

@@ -1,0 +1,67 @@
+"""Nearest-code vector quantization against one learnable codebook per depth layer.
+
+Pieces kept separate so each can be tested by hand: `nearest_code` (argmin of squared Euclidean
+distance), `straight_through` (forward value of the code, gradient of the input), `perplexity`
+(exp of the entropy of code usage: V for uniform use of V codes, 1 for a collapsed codebook).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def nearest_code(x: Tensor, codebook: Tensor) -> Tensor:
+    """x (..., N, C), codebook (..., V, C) (same leading dims) -> indices (..., N) of the nearest code.
+
+    Ties go to the lowest index (torch.argmin).
+    """
+    dist = (x * x).sum(-1, keepdim=True) - 2.0 * x @ codebook.transpose(-1, -2) + (codebook * codebook).sum(-1).unsqueeze(-2)
+    return dist.argmin(dim=-1)
+
+
+def straight_through(x: Tensor, quantized: Tensor) -> Tensor:
+    """Value of ``quantized``, gradient of the identity to ``x`` (VQ-VAE's straight-through estimator)."""
+    return x + (quantized - x).detach()
+
+
+def perplexity(indices: Tensor, num_codes: int) -> Tensor:
+    """exp(entropy) of the empirical code distribution of ``indices`` (any shape)."""
+    counts = torch.bincount(indices.reshape(-1), minlength=num_codes).float()
+    p = counts / counts.sum().clamp(min=1)
+    return torch.exp(-(p * torch.log(p.clamp(min=1e-12))).sum())
+
+
+class LayeredCodebook(nn.Module):
+    """``layers`` codebooks of ``num_codes`` x ``dim``; layer l's features are quantized against codebook l.
+
+    The codebook is filled from data on the first training batch (`init_from_data`), as k-means-style
+    VQ implementations do: with random initial codes most of 512 codes are never nearest to anything
+    and stay dead. ``initialized`` is a buffer, so a loaded checkpoint is never re-initialized.
+    """
+
+    def __init__(self, layers: int, num_codes: int, dim: int):
+        super().__init__()
+        self.layers, self.num_codes, self.dim = layers, num_codes, dim
+        self.weight = nn.Parameter(torch.empty(layers, num_codes, dim).uniform_(-1.0 / num_codes, 1.0 / num_codes))
+        self.register_buffer("initialized", torch.zeros((), dtype=torch.bool))
+
+    def quantize(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x (L, N, C) -> (codes (L, N, C) looked up with gradient to the codebook, indices (L, N))."""
+        idx = nearest_code(x.detach(), self.weight.detach())
+        codes = torch.gather(self.weight, 1, idx.unsqueeze(-1).expand(-1, -1, self.dim))
+        return codes, idx
+
+    @torch.no_grad()
+    def init_from_data(self, x: Tensor, start: int, stop: int, generator: torch.Generator | None = None) -> None:
+        """Set codes [start, stop) of every layer to random rows of x (L, N, C) (with replacement if N is small)."""
+        n, count = x.shape[1], stop - start
+        if count <= 0 or n == 0:
+            return
+        if n >= count:
+            rows = torch.stack([torch.randperm(n, generator=generator, device="cpu")[:count] for _ in range(self.layers)])
+        else:
+            rows = torch.randint(0, n, (self.layers, count), generator=generator, device="cpu")
+        rows = rows.to(x.device)
+        picked = torch.gather(x, 1, rows.unsqueeze(-1).expand(-1, -1, self.dim))
+        self.weight.data[:, start:stop] = picked + 1e-3 * picked.std().clamp(min=1e-6) * torch.randn_like(picked)
