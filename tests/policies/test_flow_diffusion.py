@@ -162,13 +162,19 @@ def test_flow_targets_layout_scale_and_clipping():
     assert flow.abs().sum() == pytest.approx(1.2)
 
 
-def test_flow_scale_from_dataset_stats_max_abs_and_saved():
-    stats = {FLOW_DISPLACEMENTS: {"min": np.array([-0.004, -0.02, 0.0]), "max": np.array([0.01, 0.003, 0.001])}}
-    policy = FlowDiffusion3DPolicy(small_config(), dataset_stats=stats)
-    assert policy.model.flow_scale.item() == pytest.approx(0.02)
-    assert policy.ema_model.flow_scale.item() == pytest.approx(0.02)
+def test_flow_scale_from_dataset_stats_and_saved():
+    stats = {FLOW_DISPLACEMENTS: {"min": np.array([-0.12, -0.02, 0.0]), "max": np.array([0.01, 0.003, 0.001]),
+                                  "q01": np.array([-0.004, -0.008, 0.0]), "q99": np.array([0.002, 0.003, 0.001])}}
+    policy = FlowDiffusion3DPolicy(small_config(), dataset_stats=stats)  # quantile: 1.25 * 0.008
+    assert policy.model.flow_scale.item() == pytest.approx(0.01)
+    assert policy.ema_model.flow_scale.item() == pytest.approx(0.01)
+    max_abs = FlowDiffusion3DPolicy(small_config(flow_normalization="max_abs"), dataset_stats=stats)
+    assert max_abs.model.flow_scale.item() == pytest.approx(0.12)
+    no_quantiles = {FLOW_DISPLACEMENTS: {k: stats[FLOW_DISPLACEMENTS][k] for k in ("min", "max")}}
+    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=no_quantiles).model.flow_scale.item() == pytest.approx(0.12)
     static = {FLOW_DISPLACEMENTS: {"min": np.zeros(3), "max": np.zeros(3)}}
     assert FlowDiffusion3DPolicy(small_config(), dataset_stats=static).model.flow_scale.item() == pytest.approx(1e-3)
+    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=None).model.flow_scale.item() == pytest.approx(0.01)
     assert FlowDiffusion3DPolicy(small_config(flow_normalization="constant", flow_scale=0.05),
                                  dataset_stats=stats).model.flow_scale.item() == pytest.approx(0.05)
 
@@ -475,6 +481,10 @@ def test_flow_trajectories_and_renderers(tmp_path):
     img = render_flow_overlay(np.zeros((64, 64, 3), np.uint8), q, disp, k, ext, gt_displacements=disp,
                               path=tmp_path / "o.png")
     assert (tmp_path / "o.png").is_file() and img.shape[-1] == 3
+    from lerobot_flowpolicies.policies.flow_diffusion.flow_viz import write_flow_rrd
+
+    rrd = write_flow_rrd(tmp_path / "f.rrd", q, disp, disp * 0.5, valid, point_cloud=np.random.rand(50, 6))
+    assert rrd.stat().st_size > 100
 
 
 def test_flow_viz_hook_writes_pngs_during_rollout(tmp_path):
@@ -559,3 +569,10 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
         actions.append(p.select_action(dict(batch)))
     assert torch.equal(actions[0], actions[1])
     assert torch.isfinite(actions[0]).all()
+
+    # flow prediction error on a recorded episode (what the benchmark reports next to success)
+    from lerobot_flowpolicies.policies.flow_diffusion.flow_eval import flow_endpoint_error
+
+    res = flow_endpoint_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], max_frames=8, batch_size=4)
+    assert res["frames"] == 8 and res["valid_entries"] > 0
+    assert math.isfinite(res["flow_epe_mm"]) and res["zero_flow_epe_mm"] >= 0

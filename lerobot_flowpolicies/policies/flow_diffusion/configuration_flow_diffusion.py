@@ -20,7 +20,7 @@ from lerobot_flowpolicies.common.keys import (
 )
 
 ACTION_FLOW_SOURCES = ("ground_truth", "predicted", "schedule")
-FLOW_NORMALIZATIONS = ("max_abs", "constant")
+FLOW_NORMALIZATIONS = ("quantile", "max_abs", "constant")
 DEPTH_SUFFIX = "_depth"
 IMAGES_PREFIX = "observation.images."
 
@@ -62,10 +62,14 @@ class FlowDiffusion3DConfig(PreTrainedConfig):
     temporal axis is only T_f = 16 steps, so a per-token MLP over the whole trajectory is enough; a
     per-query temporal U-Net would instead denoise each query alone and miss that coherence.
     Flow normalization: displacements are divided by one isotropic scale (isotropic keeps directions
-    of rigid motion intact): with ``flow_normalization="max_abs"`` it is the largest |displacement|
-    in the dataset stats (so the targets lie in [-1, 1] and DDIM clipping is lossless), else / without
-    stats ``flow_scale`` metres (0.01 m: a Meta-World hand step is at most 1 cm). The scale is a
-    model buffer, saved with the weights.
+    of rigid motion intact) and clipped to [-1, 1] (the DDIM clip range). ``flow_normalization``:
+    "quantile" (default) = ``flow_quantile_margin`` x the largest |q01| / |q99| of the dataset's
+    displacement stats: robust to rare outliers (max_abs would let one glitch squash every real
+    motion towards 0) while the margin keeps the fast real motions (the top 1%) unclipped;
+    "max_abs" = the largest |min| / |max| (nothing clipped); "constant" = ``flow_scale`` metres
+    (0.01 m: a Meta-World hand step is at most ~1 cm), also the fallback without stats. The scale
+    is a model buffer, saved with the weights. Measured on a 3-episode drawer-open-v3 recording:
+    q01/q99 reach 1.1 cm, the true maximum is 1.3 cm (-> scale 1.4 cm).
 
     Action generator: a DP-style conditional 1D U-Net (shared ``ConditionalUnet1d``) over the action
     chunk (``horizon`` 16, executes ``n_action_steps`` 8), conditioned by FiLM on global observation
@@ -142,9 +146,10 @@ class FlowDiffusion3DConfig(PreTrainedConfig):
     flow_transformer_heads: int = 8
     flow_transformer_ff_mult: int = 4
     flow_dropout: float = 0.0
-    flow_normalization: str = "max_abs"
+    flow_normalization: str = "quantile"
+    flow_quantile_margin: float = 1.25
     flow_scale: float = 0.01  # metres per normalized unit (constant normalization / no stats)
-    flow_scale_min: float = 1e-3  # floor for the max_abs scale (a dataset with a static scene)
+    flow_scale_min: float = 1e-3  # floor for a stats-based scale (a dataset with a static scene)
     flow_loss_weight: float = 1.0
 
     # -- plan embedding and action generator --------------------------------------------------

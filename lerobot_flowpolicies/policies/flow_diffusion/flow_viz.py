@@ -192,3 +192,39 @@ def predict_flow_for_frame(policy, preprocessor, frame: dict, seed: int | None =
         "gt": gt[0].float().cpu().numpy(),
         "valid": valid[0].transpose(0, 1).cpu().numpy().astype(bool),
     }
+
+
+def write_flow_rrd(
+    path: str | Path,
+    query_points: np.ndarray,
+    pred_displacements: np.ndarray,
+    gt_displacements: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    point_cloud: np.ndarray | None = None,
+) -> Path:
+    """Rerun recording (.rrd) of one observation: cloud, queries, predicted / ground-truth trajectories.
+
+    Same world frame and entity layout as ``flowpolicies-viz`` (``world/point_cloud``), so the two
+    recordings can be opened side by side; trajectories are line strips, totals are arrows.
+    """
+    import rerun as rr
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("flowpolicies_3dfdp_flow")
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    if point_cloud is not None:
+        pc = np.asarray(point_cloud)
+        colors = (np.clip(pc[:, 3:6], 0, 1) * 255).astype(np.uint8) if pc.shape[-1] >= 6 else None
+        rec.log("world/point_cloud", rr.Points3D(pc[:, :3], colors=colors, radii=0.003))
+    q = np.asarray(query_points)[..., :3]
+    rec.log("world/query_points", rr.Points3D(q, colors=[0, 0, 0], radii=0.005))
+    flows = [("predicted", pred_displacements, None, [40, 110, 255])]
+    if gt_displacements is not None:
+        flows.append(("ground_truth", gt_displacements, valid, [255, 140, 0]))
+    for name, disp, v, color in flows:
+        traj = flow_trajectories(q, disp, v)
+        rec.log(f"world/flow/{name}/trajectories", rr.LineStrips3D(list(traj), colors=color, radii=0.0015))
+        rec.log(f"world/flow/{name}/total", rr.Arrows3D(origins=traj[:, 0], vectors=traj[:, -1] - traj[:, 0], colors=color))
+    rec.save(str(path))
+    return path

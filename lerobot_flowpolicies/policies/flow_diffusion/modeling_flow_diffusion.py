@@ -192,15 +192,19 @@ class FlowDiffusion3DModel(nn.Module):
         )
 
     def set_flow_scale_from_stats(self, dataset_stats: dict | None) -> None:
+        """Isotropic flow scale (metres per unit) from the displacement stats; see the config docstring."""
         cfg = self.config
-        if not cfg.use_flow or cfg.flow_normalization != "max_abs" or not dataset_stats:
+        if not cfg.use_flow or cfg.flow_normalization == "constant" or not dataset_stats:
             return
-        stats = dataset_stats.get(FLOW_DISPLACEMENTS)
-        if not stats or "min" not in stats or "max" not in stats:
+        stats = dataset_stats.get(FLOW_DISPLACEMENTS) or {}
+        lo_key, hi_key, margin = "min", "max", 1.0
+        if cfg.flow_normalization == "quantile" and "q01" in stats and "q99" in stats:
+            lo_key, hi_key, margin = "q01", "q99", cfg.flow_quantile_margin
+        if lo_key not in stats or hi_key not in stats:
             return
-        lo = torch.as_tensor(stats["min"], dtype=torch.float32).abs().max()
-        hi = torch.as_tensor(stats["max"], dtype=torch.float32).abs().max()
-        self.flow_scale.fill_(max(float(torch.maximum(lo, hi)), cfg.flow_scale_min))
+        lo = torch.as_tensor(stats[lo_key], dtype=torch.float32).abs().max()
+        hi = torch.as_tensor(stats[hi_key], dtype=torch.float32).abs().max()
+        self.flow_scale.fill_(max(margin * float(torch.maximum(lo, hi)), cfg.flow_scale_min))
 
     # -- observation encoding ------------------------------------------------------------
     def encode_observations(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:

@@ -1,0 +1,108 @@
+"""Flow prediction error of a trained 3dfdp checkpoint on recorded episodes (mean end-point error, mm).
+
+    python -m lerobot_flowpolicies.policies.flow_diffusion.flow_eval CKPT --dataset.root=DIR \
+        --dataset.repo_id=local/x --episodes=8,9 [--max_frames=400] [--batch_size=32] [--seed=0]
+
+For every frame the policy predicts the flow of the recorder's query points (the same deterministic
+FPS rule the policy applies at inference, so these are the points it would pick) with the EMA
+weights and the inference DDIM schedule, and the error ||pred - gt|| of each per-step displacement
+is averaged over the entries the recorder marks valid. Prints and returns a JSON dict.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from lerobot_flowpolicies.common.keys import FLOW_DISPLACEMENTS, FLOW_VALID, SCENE_FLOW_KEYS
+
+
+@torch.no_grad()
+def flow_endpoint_error(
+    checkpoint: str | Path,
+    dataset_root: str | Path,
+    repo_id: str,
+    episodes: list[int] | None = None,
+    max_frames: int | None = None,
+    batch_size: int = 32,
+    seed: int = 0,
+    device: str = "cpu",
+) -> dict:
+    import lerobot_flowpolicies  # noqa: F401
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
+
+    policy = FlowDiffusion3DPolicy.from_pretrained(str(checkpoint))
+    policy.config.device = device
+    policy.to(device).eval()
+    if not policy.config.use_flow:
+        raise ValueError(f"{checkpoint} was trained with use_flow=false: it predicts no flow")
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint),
+                                      preprocessor_overrides={"device_processor": {"device": device}})
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    missing = [k for k in SCENE_FLOW_KEYS if k not in meta.features]
+    if missing:
+        raise KeyError(f"dataset {repo_id!r} lacks the flow labels {missing}: record it with --scene_flow=true")
+    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
+                        delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    indices = list(range(len(ds)))[: max_frames or None]
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False)
+    model = policy.inference_model()
+    generator = torch.Generator(device=device).manual_seed(seed)
+    err_sum, n_valid, n_frames, static_sum = 0.0, 0.0, 0, 0.0
+    for raw in loader:
+        obs = {k: v for k, v in raw.items() if k.startswith("observation.")}
+        batch = policy._time_batch(pre(obs))
+        global_cond, cloud, local = model.encode_observations(batch)
+        queries, _, valid = model.flow_targets(batch)
+        flow = model.sample_flow(model.query_features(queries, cloud, local), global_cond, generator=generator)
+        pred = flow.transpose(1, 2) * model.flow_scale  # (B, T_f, M, 3) metres
+        gt = batch[FLOW_DISPLACEMENTS][:, -1].float()
+        v = batch[FLOW_VALID][:, -1].float()
+        err_sum += float(((pred - gt).norm(dim=-1) * v).sum())
+        static_sum += float((gt.norm(dim=-1) * v).sum())  # error of predicting "nothing moves"
+        n_valid += float(v.sum())
+        n_frames += gt.shape[0]
+    result = {
+        "checkpoint": str(checkpoint),
+        "dataset": repo_id,
+        "episodes": episodes,
+        "frames": n_frames,
+        "valid_entries": int(n_valid),
+        "flow_epe_mm": 1000.0 * err_sum / max(n_valid, 1.0),
+        "zero_flow_epe_mm": 1000.0 * static_sum / max(n_valid, 1.0),
+        "num_inference_steps": policy.config.num_inference_steps,
+        "seed": seed,
+    }
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0].startswith("--"):
+        print(__doc__, file=sys.stderr)
+        raise SystemExit(2)
+    opts = dict(a.removeprefix("--").split("=", 1) for a in args[1:])
+    result = flow_endpoint_error(
+        args[0],
+        dataset_root=opts["dataset.root"],
+        repo_id=opts.get("dataset.repo_id", "local/dataset"),
+        episodes=[int(e) for e in opts["episodes"].split(",")] if opts.get("episodes") else None,
+        max_frames=int(opts["max_frames"]) if "max_frames" in opts else None,
+        batch_size=int(opts.get("batch_size", 32)),
+        seed=int(opts.get("seed", 0)),
+        device=opts.get("device", "cpu"),
+    )
+    print(json.dumps(result, indent=2))
+    if "output" in opts:
+        Path(opts["output"]).write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
