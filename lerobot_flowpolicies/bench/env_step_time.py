@@ -91,7 +91,8 @@ def main(argv=None):
         "task": args.task, "camera": args.camera, "image": [args.height, args.width], "num_points": args.num_points,
         "stock_aloha_step_ms": stock, "aloha_3d": ours,
         "speedup_full_step": stock / ours["step_ms"],
-        "speedup_without_point_cloud": stock / max(ours["step_ms"] - ours["point_cloud_ms"], 1e-9),
+        # RGB-D + calibration only (what a policy building its cloud from depth needs)
+        "speedup_physics_and_render": stock / (ours["physics_ms"] + ours["render_rgb_depth_ms"]),
         "machine": machine_info(),
     }
     print(json.dumps(out, indent=1, default=str))
