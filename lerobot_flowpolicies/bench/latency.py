@@ -32,12 +32,12 @@ from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package
 from lerobot_flowpolicies.bench.presets import PRESET_DIR, PolicyPreset, resolve_preset, select_input_features
 from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
 
-BASELINE_PRESETS = ("diffusion_cpu", "act_cpu")
+BASELINE_PRESETS = ("diffusion_cpu", "act_cpu", "diffusion_paper")
 
 
 def discover_our_presets(preset_dir: Path = PRESET_DIR) -> list[str]:
-    """Every CPU preset in configs/policies that is not a built-in baseline (ours, as they land)."""
-    return sorted(p.stem for p in preset_dir.glob("*.json") if p.stem not in BASELINE_PRESETS)
+    """Every `*_cpu.json` preset that is not a built-in baseline (ours, as they land; ablations are opt-in)."""
+    return sorted(p.stem for p in preset_dir.glob("*_cpu.json") if p.stem not in BASELINE_PRESETS)
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -252,19 +252,19 @@ def resolve_devices(devices: list[str]) -> list[str]:
     return list(dict.fromkeys(out))
 
 
-def ensure_latency_dataset(cfg: LatencyConfig) -> tuple[str, Path]:
-    """An existing dataset (features + stats), else a tiny one recorded with flowpolicies-record."""
+def ensure_latency_dataset(cfg: LatencyConfig):
+    """(Bench, Dataset): an existing dataset (features + stats), else a tiny one recorded with flowpolicies-record."""
+    from lerobot_flowpolicies.bench.runner import Bench, Dataset
+
+    rc = RunConfig(name="latency", env=cfg.env, tasks=[cfg.task], env_args=cfg.env_args, n_demos=cfg.n_demos,
+                   work_dir=cfg.work_dir, num_threads=cfg.num_threads)
+    bench = Bench(rc)
     if cfg.dataset_root:
         root = Path(cfg.dataset_root)
         if not (root / "meta" / "info.json").exists():
             raise FileNotFoundError(f"--dataset_root={root} is not a LeRobot dataset (no meta/info.json)")
-        return cfg.dataset_repo_id, root
-    from lerobot_flowpolicies.bench.runner import Bench
-
-    rc = RunConfig(name="latency", env=cfg.env, tasks=[cfg.task], env_args=cfg.env_args, n_demos=cfg.n_demos,
-                   work_dir=cfg.work_dir, num_threads=cfg.num_threads)
-    ds = Bench(rc).ensure_dataset(cfg.env, cfg.task)
-    return ds.repo_id, ds.root
+        return bench, Dataset(root, cfg.dataset_repo_id, json.loads((root / "meta" / "info.json").read_text()), None, None)
+    return bench, bench.ensure_dataset(cfg.env, cfg.task)
 
 
 def run_latency(cfg: LatencyConfig) -> list[dict]:
@@ -278,8 +278,13 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
     if cfg.reference not in specs:
         specs.insert(0, cfg.reference)
     presets = {s: resolve_preset(s) for s in specs}
-    repo_id, root = ensure_latency_dataset(cfg)
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    bench, ds = ensure_latency_dataset(cfg)
+    repo_id = ds.repo_id
+    # Each policy reads the same column view it trains on (see Bench.training_view).
+    metas = {}
+    for spec, preset in presets.items():
+        view, _ = bench.training_view(ds, preset)
+        metas[spec] = LeRobotDatasetMetadata(view.repo_id, root=view.root)
     env_cfg = make_env_config(cfg.env, cfg.task, cfg.env_args)
     frames = collect_observations(env_cfg, max(cfg.batch_sizes), n_frames=max(4, min(cfg.iters, 8)), seed=cfg.seed)
 
@@ -287,7 +292,7 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
     for device in resolve_devices(cfg.devices):
         for spec, preset in presets.items():
             print(f"latency: {preset.label} on {device} ...", flush=True)
-            measured += measure_policy(preset, meta, frames, device, cfg.batch_sizes, cfg)
+            measured += measure_policy(preset, metas[spec], frames, device, cfg.batch_sizes, cfg)
 
     ref = {(m.device, m.batch_size): m for m in measured if m.preset.spec == cfg.reference}
     commit, machine, versions = git_commit(), machine_info(), package_versions()

@@ -8,7 +8,10 @@ Preset file format (flat JSON object; documented in configs/README.md):
   ``_``, so ``3dfdp_cpu.json`` -> ``3dfdp``), ``variant`` (ablation name or null), ``train`` (dict of
   top-level lerobot-train overrides such as ``batch_size``), ``input_keys`` / ``exclude_input_keys``
   (glob patterns selecting dataset features to pass as ``--policy.input_features``, for built-in
-  policies that cannot prune their inputs themselves), and any key starting with ``_`` (comments).
+  policies that cannot prune their inputs themselves), ``dataset_keys`` (glob patterns of the
+  dataset columns the policy reads in training, inputs and training-only labels; the harness trains
+  on a copy without the other columns, which LeRobot would otherwise decode for every sample), and
+  any key starting with ``_`` (comments).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pathlib import Path
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
 
 PRESET_DIR = REPO_ROOT / "configs" / "policies"
-RESERVED_KEYS = {"policy_type", "type", "variant", "train", "input_keys", "exclude_input_keys"}
+RESERVED_KEYS = {"policy_type", "type", "variant", "train", "input_keys", "exclude_input_keys", "dataset_keys"}
 
 
 @dataclass
@@ -37,6 +40,7 @@ class PolicyPreset:
     train_overrides: dict = field(default_factory=dict)
     input_keys: list[str] | None = None
     exclude_input_keys: list[str] = field(default_factory=list)
+    dataset_keys: list[str] | None = None
     path: Path | None = None
 
     def policy_args(self) -> list[str]:
@@ -97,6 +101,9 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
     input_keys = raw.get("input_keys")
     if input_keys is not None and (not isinstance(input_keys, list) or not input_keys):
         raise ValueError(f"policy preset {path}: 'input_keys' must be a non-empty list of glob patterns, found {input_keys!r}")
+    dataset_keys = raw.get("dataset_keys")
+    if dataset_keys is not None and (not isinstance(dataset_keys, list) or not dataset_keys):
+        raise ValueError(f"policy preset {path}: 'dataset_keys' must be a non-empty list of glob patterns, found {dataset_keys!r}")
     overrides = {k: v for k, v in raw.items() if k not in RESERVED_KEYS and not k.startswith("_")}
     return PolicyPreset(
         spec=spec or str(path),
@@ -108,6 +115,7 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
         train_overrides=dict(train),
         input_keys=input_keys,
         exclude_input_keys=list(raw.get("exclude_input_keys", []) or []),
+        dataset_keys=dataset_keys,
         path=Path(path),
     )
 

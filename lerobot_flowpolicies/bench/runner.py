@@ -66,11 +66,13 @@ class Dataset:
     info: dict
     record_command: str | None
     record_wall_s: float | None
+    source_root: Path | None = None  # for a column view: the recorded dataset it was cut from
+    view_command: str | None = None
 
     @property
     def recording(self) -> dict:
         """The recorder's own report (episode seeds used, rejected seeds, acceptance), if it wrote one."""
-        return _read_json(self.root / "meta" / "flowpolicies_recording.json") or {}
+        return _read_json((self.source_root or self.root) / "meta" / "flowpolicies_recording.json") or {}
 
 
 @dataclass
@@ -242,6 +244,59 @@ class Bench:
             raise BenchError(
                 f"eval seeds {lo}..{hi} overlap demo seeds {clash[:5]} of {ds.root}: raise --eval_seed_start"
             )
+
+    def training_view(self, ds: Dataset, preset: PolicyPreset) -> tuple[Dataset, list[str] | None]:
+        """The dataset with only the columns the policy reads (LeRobot's official remove_feature tool).
+
+        Why: with delta timestamps LeRobot queries every ``observation.*`` key separately and each query
+        formats whole rows, so unused heavy columns (1024x6 point clouds, 16x100x3 scene flow) make an
+        RGB policy's data loading ~20x slower. Dropping them changes no value the policy sees.
+        Columns kept: the preset's ``dataset_keys`` or, for presets with ``input_keys``, the selected
+        inputs + ``action``; presets with neither train on the full dataset.
+        """
+        import fnmatch
+
+        patterns = preset.dataset_keys
+        if patterns is None and preset.input_keys:
+            patterns = list(preset.input_keys)
+        if not patterns or not ds.info.get("features"):
+            return ds, None
+        feats = ds.info["features"]
+        meta_cols = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+        keep = {k for k in feats if k in meta_cols or k == "action" or k.startswith("next.")}
+        for k in feats:
+            if any(fnmatch.fnmatchcase(k, p) for p in patterns) and not any(
+                    fnmatch.fnmatchcase(k, p) for p in preset.exclude_input_keys):
+                keep.add(k)
+        drop = sorted(k for k in feats if k not in keep)
+        if not drop:
+            return ds, None
+        digest = hashlib.sha1(json.dumps(drop).encode()).hexdigest()[:8]
+        name = f"{ds.root.name}__view-{digest}"
+        root = ds.root.parent / name
+        marker = ds.root.parent / f"{name}.done.json"
+        cmd = [
+            executable("lerobot-edit-dataset"),
+            f"--repo_id={ds.repo_id}",
+            f"--root={ds.root}",
+            f"--new_repo_id=local/{name}",
+            f"--new_root={root}",
+            "--operation.type=remove_feature",
+            f"--operation.feature_names={json.dumps(drop)}",
+        ]
+        view = Dataset(root, f"local/{name}", ds.info, ds.record_command, ds.record_wall_s, ds.root)
+        if self.cfg.dry_run:
+            print(shlex.join(cmd))
+            return view, sorted(keep)
+        if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
+            _move_aside(root)
+            res = self._run(cmd, self.work / "logs" / f"view_{name}.log", f"dataset view ({len(keep)} columns)")
+            if res.returncode != 0:
+                raise self._fail(f"lerobot-edit-dataset remove_feature on {ds.root}", res)
+            _write_json(marker, {"command": shlex.join(cmd), "dropped": drop, "wall_s": res.wall_s})
+        view.info = json.loads((root / "meta" / "info.json").read_text())
+        view.view_command = shlex.join(cmd)
+        return view, sorted(keep)
 
     # -- 2. training ------------------------------------------------------------------------------
     def train_command(self, run: RunSpec, ds: Dataset, out_dir: Path, steps: int, save_freq: int,
@@ -444,12 +499,14 @@ class Bench:
         run_dir = self.work / "runs" / run_id
         ds = self.ensure_dataset(run.env, run.task)
         self.check_seeds(ds)
-        outcome = self.train(run, ds, run_dir)
+        train_ds, kept = self.training_view(ds, run.preset)
+        outcome = self.train(run, train_ds, run_dir)
         info, eval_cmd, eval_wall = self.evaluate(
             run, outcome.checkpoint, run_dir / "eval", self.cfg.n_eval_episodes,
             f"eval {run.preset.label} {run.task} ({self.cfg.n_eval_episodes} ep)")
         overall = info.get("overall", {})
-        commands = ([ds.record_command] if ds.record_command else []) + outcome.commands + [eval_cmd]
+        commands = ([ds.record_command] if ds.record_command else []) + (
+            [train_ds.view_command] if train_ds.view_command else []) + outcome.commands + [eval_cmd]
 
         curve = []
         if self.cfg.curve_eval_episodes > 0:
@@ -499,7 +556,8 @@ class Bench:
             "record_wall_s": round(ds.record_wall_s, 2) if ds.record_wall_s else None,
             "run_wall_s": round(time.monotonic() - t0, 2),
             "curve": curve or None,
-            "dataset": {"repo_id": ds.repo_id, "total_episodes": ds.info.get("total_episodes"),
+            "dataset": {"repo_id": ds.repo_id, "train_repo_id": train_ds.repo_id, "train_columns": kept,
+                        "total_episodes": ds.info.get("total_episodes"),
                         "total_frames": ds.info.get("total_frames"), "fps": ds.info.get("fps")},
             "videos": [_relative(p) for p in overall.get("video_paths", [])][:3],
             "device": self.cfg.device,

@@ -1,0 +1,381 @@
+"""flowpolicies-bench: result schema, presets, resume logic, table/plot generation, and a tiny real run."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_flowpolicies.bench import report
+from lerobot_flowpolicies.bench.configs import RunConfig
+from lerobot_flowpolicies.bench.machine import REPO_ROOT
+from lerobot_flowpolicies.bench.presets import cli_value, load_preset_file, resolve_preset, select_input_features
+from lerobot_flowpolicies.bench.results import REQUIRED, ResultSchemaError, load_results, validate_row, write_result
+from lerobot_flowpolicies.bench.runner import Bench, BenchError, Dataset, RunSpec, parse_train_metrics, plan_runs
+
+CHECKER = REPO_ROOT.parent / "shared" / "tools" / "check_results.py"
+BIN = Path(sys.executable).parent
+
+
+def success_row(**kw) -> dict:
+    row = {
+        "kind": "success", "policy": "diffusion", "variant": None, "config": "configs/policies/diffusion_cpu.json",
+        "policy_label": "diffusion_cpu", "env": "metaworld_3d", "task": "reach-v3", "preset": "cpu", "seed": 0,
+        "n_demos": 10, "n_eval_episodes": 50, "success_rate": 0.5, "train_steps": 100, "train_wall_s": 60.0,
+        "commit": "abc1234", "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None}, "commands": ["lerobot-train ..."],
+    }
+    row.update(kw)
+    return row
+
+
+def latency_row(**kw) -> dict:
+    row = {
+        "kind": "latency", "policy": "3dfdp", "variant": None, "policy_label": "3dfdp_cpu", "device": "cpu",
+        "batch_size": 1, "chunk_ms_median": 50.0, "chunk_ms_p90": 60.0, "baseline": "diffusion_cpu",
+        "baseline_chunk_ms_median": 100.0, "speedup": 2.0, "commit": "abc1234",
+        "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None}, "params": 2_500_000,
+        "select_action_ms_mean": 7.0, "train_samples_per_s": 40.0, "train_batch_size": 32,
+    }
+    row.update(kw)
+    return row
+
+
+# -- schema ------------------------------------------------------------------------------------------
+def test_required_fields_are_the_checkers():
+    """Our field list is exactly the one shared/tools/check_results.py enforces."""
+    if not CHECKER.exists():
+        pytest.skip(f"{CHECKER} not present")
+    src = CHECKER.read_text()
+    block = src[src.index("REQUIRED = {"): src.index("}", src.index("REQUIRED = {")) + 1]
+    namespace: dict = {}
+    exec(block, namespace)  # noqa: S102 (a literal dict from our own tool)
+    assert namespace["REQUIRED"] == REQUIRED
+
+
+def test_validate_row_names_missing_fields_and_bad_rates(tmp_path):
+    validate_row(success_row())
+    validate_row(latency_row())
+    bad = success_row()
+    del bad["train_wall_s"], bad["commit"]
+    with pytest.raises(ResultSchemaError, match="success row lacks train_wall_s, commit"):
+        validate_row(bad)
+    with pytest.raises(ResultSchemaError, match=r"success_rate must be a fraction in \[0, 1\], found 50"):
+        validate_row(success_row(success_rate=50))
+    with pytest.raises(ResultSchemaError, match="'kind' must be one of"):
+        validate_row({"kind": "speed"})
+    with pytest.raises(ResultSchemaError, match="commands must be a list"):
+        validate_row(success_row(commands="lerobot-train"))
+    # write_result validates before touching the disk
+    with pytest.raises(ResultSchemaError):
+        write_result(bad, tmp_path / "x.json")
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_written_results_pass_the_shared_checker(tmp_path):
+    write_result(success_row(), tmp_path / "a.json")
+    write_result(latency_row(), tmp_path / "lat" / "b.json")
+    assert len(load_results(tmp_path)) == 2
+    if CHECKER.exists():
+        out = subprocess.run([sys.executable, str(CHECKER), str(tmp_path)], capture_output=True, text=True)
+        assert out.returncode == 0, out.stdout
+        assert "1 success rows, 1 latency rows, 0 problems" in out.stdout
+
+
+# -- presets -----------------------------------------------------------------------------------------
+def test_baseline_presets_resolve_to_offline_lerobot_flags():
+    d = resolve_preset("diffusion_cpu")
+    assert d.policy_type == "diffusion" and d.variant is None and d.config == "configs/policies/diffusion_cpu.json"
+    args = d.policy_args()
+    assert "--policy.pretrained_backbone_weights=null" in args
+    assert "--policy.down_dims=[128,256,512]" in args
+    assert not any(a.startswith("--policy.input_keys") or a.startswith("--policy.train") for a in args)
+    a = resolve_preset("act_cpu")
+    assert a.policy_type == "act" and "--policy.pretrained_backbone_weights=null" in a.policy_args()
+    # a bare policy type is passed through untouched
+    t = resolve_preset("diffusion")
+    assert t.policy_type == "diffusion" and t.policy_overrides == {} and t.config == "diffusion"
+
+
+def test_preset_file_rules(tmp_path):
+    p = tmp_path / "3dfdp_tiny.json"
+    p.write_text(json.dumps({"_comment": "x", "variant": "noflow", "train": {"batch_size": 4}, "use_flow": False}))
+    preset = load_preset_file(p)
+    assert preset.policy_type == "3dfdp"  # from the file-name stem
+    assert preset.variant == "noflow" and preset.train_overrides == {"batch_size": 4}
+    assert preset.policy_args() == ["--policy.use_flow=false"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        load_preset_file(bad)
+    with pytest.raises(FileNotFoundError, match="available presets"):
+        resolve_preset("nonexistent_cpu")
+    assert cli_value(None) == "null" and cli_value(True) == "true" and cli_value([1, 2]) == "[1,2]"
+    assert cli_value({"a": 1}) == '{"a":1}' and cli_value(0.5) == "0.5"
+
+
+def test_select_input_features_drops_depth_and_is_channel_first():
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": [4], "names": None},
+        "observation.point_cloud": {"dtype": "float32", "shape": [1024, 6], "names": None},
+        "observation.images.corner2": {"dtype": "image", "shape": [128, 128, 3], "names": ["height", "width", "channels"]},
+        "observation.images.corner2_depth": {"dtype": "image", "shape": [128, 128, 1],
+                                             "names": ["height", "width", "channels"]},
+        "action": {"dtype": "float32", "shape": [4], "names": None},
+    }
+    out = select_input_features(feats, ["observation.state", "observation.images.*"], ["observation.images.*_depth"])
+    assert out == {"observation.state": {"type": "STATE", "shape": [4]},
+                   "observation.images.corner2": {"type": "VISUAL", "shape": [3, 128, 128]}}
+    with pytest.raises(ValueError, match="no dataset feature matches"):
+        select_input_features(feats, ["observation.nothing"], [])
+
+
+def test_parse_train_metrics_expands_lerobot_suffixes():
+    line = "step:1K smpl:32K ep:12 epch:3.50 loss:0.123 grdn:1.5 lr:1.0e-04 updt_s:0.5 data_s:0.1 flow_epe:0.0042"
+    m = parse_train_metrics(line)
+    assert m["step"] == 1000 and m["smpl"] == 32000 and m["loss"] == pytest.approx(0.123)
+    assert m["lr"] == pytest.approx(1e-4) and m["flow_epe"] == pytest.approx(0.0042)
+
+
+def test_plan_runs_is_the_cartesian_product_and_expands_groups():
+    cfg = RunConfig(policies=["diffusion_cpu", "act"], tasks=["reach-v3,button-press-v3"], seeds=[0, 1])
+    runs = plan_runs(cfg)
+    assert len(runs) == 2 * 2 * 2
+    assert {r.task for r in runs} == {"reach-v3", "button-press-v3"}
+    assert len(plan_runs(RunConfig(policies=["diffusion"], tasks=["very_hard"]))) == 5
+    with pytest.raises(ValueError, match="unknown Meta-World task"):
+        plan_runs(RunConfig(tasks=["not-a-task-v3"]))
+
+
+# -- resume ------------------------------------------------------------------------------------------
+def _cfg(tmp_path, **kw) -> RunConfig:
+    base = dict(name="t", policies=["diffusion_cpu"], tasks=["reach-v3", "button-press-v3"], seeds=[0],
+                n_demos=2, train_steps=5, n_eval_episodes=2, work_dir=tmp_path / "work",
+                results_dir=tmp_path / "results", report=False)
+    base.update(kw)
+    return RunConfig(**base)
+
+
+def test_resume_skips_finished_runs_and_reruns_changed_or_forced(tmp_path, monkeypatch):
+    bench = Bench(_cfg(tmp_path), show_progress=False)
+    runs = plan_runs(bench.cfg)
+    done = runs[0]
+    write_result(success_row(task=done.task, protocol_key=json.loads(json.dumps(bench.protocol_key(done)))),
+                 bench.result_path(done))
+    called = []
+
+    def fake_run_one(self, run):
+        called.append(run.task)
+        return success_row(task=run.task)
+
+    monkeypatch.setattr(Bench, "run_one", fake_run_one)
+    bench.run_all()
+    assert called == [runs[1].task]  # the finished run was skipped
+
+    called.clear()  # a changed protocol (more eval episodes) invalidates the old row
+    Bench(_cfg(tmp_path, n_eval_episodes=5), show_progress=False).run_all()
+    assert called == [r.task for r in runs]
+
+    called.clear()
+    Bench(_cfg(tmp_path, force=True), show_progress=False).run_all()
+    assert called == [r.task for r in runs]
+
+
+def _no_subprocess(*a, **k):
+    raise AssertionError(f"no subprocess expected, got {a[0] if a else k}")
+
+
+def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_path, monkeypatch):
+    monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", _no_subprocess)
+    bench = Bench(_cfg(tmp_path), show_progress=False)
+    run = plan_runs(bench.cfg)[0]
+    name = bench.dataset_name(run.env, run.task)
+    root = bench.work / "datasets" / name
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 100, "features": {}}))
+    (bench.work / "datasets" / f"{name}.done.json").write_text(json.dumps({"command": "rec", "wall_s": 3.0}))
+    ds = bench.ensure_dataset(run.env, run.task)
+    assert ds.root == root and ds.record_command == "rec"
+
+    run_dir = bench.work / "runs" / run.run_id("t")
+    model = run_dir / "train" / "checkpoints" / "000005" / "pretrained_model"
+    model.mkdir(parents=True)
+    (model / "config.json").write_text("{}")
+    (model / "model.safetensors").write_bytes(b"")
+    (model.parent / "training_state").mkdir()
+    (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
+    (run_dir / "train_done.json").write_text(json.dumps(
+        {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"]}))
+    out = bench.train(run, ds, run_dir)
+    assert out.checkpoint == model and out.steps == 5 and out.wall_s == 12.0 and out.checkpoints == [(5, model)]
+
+
+def test_unmarked_dataset_is_moved_aside_and_recorded_again(tmp_path, monkeypatch):
+    bench = Bench(_cfg(tmp_path), show_progress=False)
+    run = plan_runs(bench.cfg)[0]
+    root = bench.work / "datasets" / bench.dataset_name(run.env, run.task)
+    (root / "meta").mkdir(parents=True)  # a crashed recording: no .done.json marker
+    seen = []
+
+    def fake_run(cmd, log_path, **kw):
+        seen.append(cmd)
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}}))
+        from lerobot_flowpolicies.bench.subproc import CommandResult
+        return CommandResult(0, 1.0, False, log_path)
+
+    monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", fake_run)
+    ds = bench.ensure_dataset(run.env, run.task)
+    assert "flowpolicies-record" in seen[0][0] and "--num_episodes=2" in seen[0]
+    assert ds.info["total_frames"] == 9
+    assert list(root.parent.glob(f"{root.name}.stale-*"))
+
+
+def test_eval_seeds_must_not_overlap_demo_seeds(tmp_path):
+    bench = Bench(_cfg(tmp_path, eval_seed_start=3, n_eval_episodes=5), show_progress=False)
+    root = tmp_path / "ds"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "flowpolicies_recording.json").write_text(json.dumps({"episode_seeds": [0, 1],
+                                                                          "rejected_seeds": [4]}))
+    with pytest.raises(BenchError, match=r"eval seeds 3..7 overlap demo seeds \[4\]"):
+        bench.check_seeds(Dataset(root, "local/x", {}, None, None))
+
+
+def test_wall_clock_budget_sets_steps_from_calibration_and_falls_back_on_hard_stop(tmp_path, monkeypatch):
+    """Calibration at 2 steps/s with ~10 s startup and a 60 s budget -> --steps=100; an interrupted
+    run falls back to the newest periodic checkpoint and is flagged stopped_early."""
+    from lerobot_flowpolicies.bench.subproc import CommandResult
+
+    bench = Bench(_cfg(tmp_path, train_steps=None, train_wall_s=60, calibration_steps=10), show_progress=False)
+    run = plan_runs(bench.cfg)[0]
+    ds = Dataset(tmp_path / "ds", "local/x", {"total_frames": 100, "features": {}}, None, None)
+    run_dir = tmp_path / "run"
+    cmds = []
+
+    def fake_run(cmd, log_path, *, on_line=None, deadline_s=None, **kw):
+        cmds.append((cmd, deadline_s))
+        steps = int(next(a for a in cmd if a.startswith("--steps=")).split("=")[1])
+        if "--save_checkpoint=false" in cmd:  # calibration: step k done at 10 + k/2 seconds
+            for k in range(1, steps + 1):
+                on_line(f"Training:  {k}/{steps} [00:01<00:01, 2.00step/s]", 10 + k / 2)
+            return CommandResult(0, 10 + steps / 2, False, log_path)
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+        save = int(next(a for a in cmd if a.startswith("--save_freq=")).split("=")[1])
+        for s in (save, 2 * save):  # killed after two periodic checkpoints
+            m = out / "checkpoints" / f"{s:06d}" / "pretrained_model"
+            m.mkdir(parents=True)
+            (m / "config.json").write_text("{}")
+            (m / "model.safetensors").write_bytes(b"")
+            (m.parent / "training_state").mkdir()
+            (m.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": s}))
+        return CommandResult(-2, deadline_s + 1, True, log_path)
+
+    monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", fake_run)
+    out = bench.train(run, ds, run_dir)
+    (calib_cmd, _), (train_cmd, deadline) = cmds
+    assert "--steps=10" in calib_cmd
+    assert "--steps=100" in train_cmd and "--save_freq=20" in train_cmd
+    assert deadline == pytest.approx(75.0)
+    assert out.stopped_early and out.steps == 40 and out.calibration["steps_per_s"] == pytest.approx(2.0)
+    assert json.loads((run_dir / "train_done.json").read_text())["stopped_early"] is True
+
+
+# -- tables, plots, README sections ------------------------------------------------------------------
+def _hand_made_results(root: Path) -> None:
+    for policy, rates in (("diffusion_cpu", {"reach-v3": (0.4, 0.6), "drawer-open-v3": (0.2, 0.2)}),
+                          ("3dfdp_cpu", {"reach-v3": (0.9, 1.0), "drawer-open-v3": (0.5, 0.7)})):
+        for task, (r0, r1) in rates.items():
+            for seed, r in ((0, r0), (1, r1)):
+                curve = [{"step": 50, "success_rate": r / 2, "n_episodes": 10},
+                         {"step": 100, "success_rate": r, "n_episodes": 50}]
+                write_result(success_row(policy=policy.split("_")[0], policy_label=policy, task=task, seed=seed,
+                                         success_rate=r, curve=curve),
+                             root / f"cpu__{policy}__{task}__seed{seed}.json")
+    write_result(latency_row(), root / "latency" / "a.json")
+    write_result(latency_row(policy="diffusion", policy_label="diffusion_cpu", chunk_ms_median=100.0,
+                             chunk_ms_p90=120.0, speedup=1.0), root / "latency" / "b.json")
+
+
+def test_tables_plots_and_readme_sections_from_hand_made_jsons(tmp_path):
+    results = tmp_path / "results"
+    _hand_made_results(results)
+    (results / "notes.json").write_text('{"not": "a result"}')  # ignored: no kind
+    readme = tmp_path / "README.md"
+    readme.write_text("# X\n\n## Results\n<!-- results:start -->\nold typed table\n<!-- results:end -->\n\n"
+                      "## Speed\n<!-- speed:start -->\n<!-- speed:end -->\ntail text\n")
+    out = report.generate(results, readme=readme)
+    table = (results / "README.md").read_text()
+    # mean ± std over the two seeds, tasks sorted, mean column over tasks
+    assert "| policy | drawer-open-v3 | reach-v3 | mean |" in table
+    assert "| 3dfdp_cpu | 60.0 ± 14.1 | 95.0 ± 7.1 | 77.5 |" in table
+    assert "| diffusion_cpu | 20.0 ± 0.0 | 50.0 ± 14.1 | 35.0 |" in table
+    assert "| 3dfdp_cpu | cpu | 1 | 50.0 | 60.0 | 7.0 | diffusion_cpu (100.0 ms) | 2.00x | 2.50 | 40.0 (32) |" in table
+    for name in ("success_cpu_metaworld_3d.png", "curve_cpu_metaworld_3d.png", "latency_cpu.png"):
+        assert (results / "plots" / name).stat().st_size > 1000
+    text = readme.read_text()
+    assert out["readme_sections"] == ["results", "speed"]
+    assert "old typed table" not in text and "tail text" in text
+    assert "| 3dfdp_cpu | 60.0 ± 14.1 | 95.0 ± 7.1 | 77.5 |" in text
+    assert "](results/plots/success_cpu_metaworld_3d.png)" in text  # paths relative to the README
+    # regenerating is idempotent
+    report.generate(results, readme=readme)
+    assert readme.read_text() == text
+
+
+def test_readme_without_markers_is_left_alone(tmp_path):
+    results = tmp_path / "results"
+    _hand_made_results(results)
+    readme = tmp_path / "README.md"
+    readme.write_text("# no markers\n")
+    out = report.generate(results, readme=readme, plots=False)
+    assert out["readme_sections"] == [] and readme.read_text() == "# no markers\n"
+
+
+def test_report_cli_and_malformed_result_error(tmp_path):
+    results = tmp_path / "results"
+    _hand_made_results(results)
+    proc = subprocess.run([str(BIN / "flowpolicies-bench"), "report", f"--results_dir={results}", "--readme=",
+                           "--plots=false"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "8 success rows, 2 latency rows" in proc.stdout
+    bad = success_row()
+    del bad["seed"]
+    (results / "broken.json").write_text(json.dumps(bad))
+    with pytest.raises(ResultSchemaError, match="broken.json: success row lacks seed"):
+        report.generate(results, plots=False)
+
+
+# -- one tiny real run -------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
+    """The real chain: flowpolicies-record -> lerobot-edit-dataset -> lerobot-train -> lerobot-eval
+    -> result JSON -> table + plot, all in tmp_path (never the repository's docs/results)."""
+    repo_results = sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*"))
+    results, work = tmp_path / "results", tmp_path / "work"
+    args = [
+        str(BIN / "flowpolicies-bench"), "run", "--config_path=configs/protocols/cpu-smoke.json",
+        "--n_demos=1", "--train_steps=4", "--batch_size=4", "--log_freq=2", "--save_freq=0",
+        "--n_eval_episodes=1", "--curve_eval_episodes=0",
+        '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
+        '--record_args=["--flow_num_queries=16"]',
+        f"--results_dir={results}", f"--work_dir={work}", "--num_threads=1",
+    ]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    rows = load_results(results, "success")
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["policy"] == "diffusion" and row["preset"] == "cpu-smoke" and row["train_steps"] == 4
+    assert row["n_eval_episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0
+    assert row["eval_seeds"][0] == 100000 and max(row["demo_seeds"]) < 100000
+    assert any("lerobot-train" in c for c in row["commands"]) and any("lerobot-eval" in c for c in row["commands"])
+    assert "observation.point_cloud" not in row["dataset"]["train_columns"]
+    assert (results / "README.md").read_text().count("diffusion_cpu") >= 2
+    assert (results / "plots" / "success_cpu-smoke_metaworld_3d.png").exists()
+    # resume: a second invocation skips the finished run without starting any CLI
+    proc2 = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    assert proc2.returncode == 0 and re.search(r"done, skipping", proc2.stdout), proc2.stdout[-2000:]
+    assert sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*")) == repo_results
