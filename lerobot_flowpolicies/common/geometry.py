@@ -129,12 +129,18 @@ def farthest_point_sampling(
 
 
 def _fps_loop(coords: Tensor, valid: Tensor, num_samples: int) -> Tensor:
-    """FPS on (B, 3, P) coordinates; per-axis in-place updates are ~2x faster than (B, P, 3) on CPU."""
+    """FPS on (B, 3, P) coordinates with per-axis in-place updates.
+
+    On CPU the loop runs in numpy: its per-call overhead is ~4x lower than torch's, and the loop is
+    a thousand tiny calls. Invalid points start at distance -1 and stay there (distances are >= 0),
+    so they are never chosen while a valid one remains.
+    """
+    if coords.device.type == "cpu":
+        return torch.from_numpy(_fps_loop_numpy(coords.detach().numpy(), valid.numpy(), num_samples))
     batch, _, num_points = coords.shape
     device = coords.device
     batch_idx = torch.arange(batch, device=device)
     indices = torch.zeros(batch, num_samples, dtype=torch.long, device=device)
-    # invalid points start at -1 so they are never chosen while a valid one remains
     min_dist = torch.where(valid, torch.tensor(float("inf"), device=device), torch.tensor(-1.0, device=device))
     diff = torch.empty(batch, num_points, device=device)
     dist = torch.empty(batch, num_points, device=device)
@@ -148,9 +154,32 @@ def _fps_loop(coords: Tensor, valid: Tensor, num_samples: int) -> Tensor:
         dist.addcmul_(diff, diff)
         torch.sub(coords[:, 2], chosen[:, 2:3], out=diff)
         dist.addcmul_(diff, diff)
-        dist.masked_fill_(~valid, -1.0)
         torch.minimum(min_dist, dist, out=min_dist)
         current = min_dist.argmax(dim=1)
+    return indices
+
+
+def _fps_loop_numpy(coords: np.ndarray, valid: np.ndarray, num_samples: int) -> np.ndarray:
+    batch, _, num_points = coords.shape
+    indices = np.zeros((batch, num_samples), dtype=np.int64)
+    diff = np.empty(num_points, dtype=np.float32)
+    dist = np.empty(num_points, dtype=np.float32)
+    for b in range(batch):
+        x, y, z = coords[b]
+        min_dist = np.where(valid[b], np.float32(np.inf), np.float32(-1.0)).astype(np.float32)
+        current = 0
+        for i in range(num_samples):
+            indices[b, i] = current
+            np.subtract(x, x[current], out=diff)
+            np.multiply(diff, diff, out=dist)
+            np.subtract(y, y[current], out=diff)
+            diff *= diff
+            dist += diff
+            np.subtract(z, z[current], out=diff)
+            diff *= diff
+            dist += diff
+            np.minimum(min_dist, dist, out=min_dist)
+            current = int(min_dist.argmax())
     return indices
 
 
