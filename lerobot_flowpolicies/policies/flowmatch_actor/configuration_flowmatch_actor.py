@@ -76,6 +76,9 @@ class FlowMatchActor3DConfig(PreTrainedConfig):
         encoder, which is never downloaded.
       - Sampled positions (delta mode: deltas) are clamped to the normalised [-1, 1] box, i.e. the
         demonstrated range plus the margin (``clamp_to_workspace``); the authors do not clamp.
+      - LeRobot gives every ``observation.*`` key the same history, so nhist = 3 also loads 3 frames of
+        each image and depth map (only the last is encoded); about 1.8x the data-loading time of
+        ``n_obs_steps=1`` on the recorded Meta-World data.
       - No image/point augmentation (the authors use random affine + resized crops).
     """
 
