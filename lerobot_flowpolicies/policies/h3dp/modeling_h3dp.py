@@ -141,6 +141,12 @@ class H3DPPolicy(PreTrainedPolicy):
                 f"{key} stats give depth range [{lo}, {hi}] m (depth_unit={cfg.depth_unit!r}): need 0 <= min < max; "
                 "set --policy.depth_min/--policy.depth_max"
             )
+        if lo == 0.0:
+            logger.warning(
+                "h3dp: the %s stats start at 0 m (holes / background stored as 0 count in LeRobot's stats), so the "
+                "layers span [0, %.3f] m and the workspace may fall into one or two of them; set "
+                "--policy.depth_min/--policy.depth_max to the workspace's depth range for sharper layers", key, hi,
+            )
         cfg.depth_min, cfg.depth_max = lo, hi
         logger.info("h3dp depth range from dataset stats (%s): [%.4f, %.4f] m", cfg.depth_range_stat, lo, hi)
 
@@ -230,8 +236,9 @@ class H3DPPolicy(PreTrainedPolicy):
         info = {
             "loss_diffusion": loss_diff.mean().item(),
             "loss_consistency": loss_cons.mean().item(),
-            "loss_codebook": loss_cb.mean().item(),
-            "loss_commitment": loss_commit.mean().item(),
+            # The codebook and commitment terms have the same value ||f_hat_k - f||^2 (mean over scales);
+            # they differ only in where the gradient goes, so one number is logged.
+            "vq_reconstruction_mse": loss_cb.mean().item(),
             "codebook_perplexity": q.perplexity.mean().item(),
             "codebook_perplexity_min": q.perplexity.min().item(),
             "codebook_usage": self._usage(q),
