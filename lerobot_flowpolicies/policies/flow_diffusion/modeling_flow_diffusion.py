@@ -476,7 +476,8 @@ class FlowDiffusion3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             flow_noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+                             flow_noise: Tensor | None = None, generator: torch.Generator | None = None,
+                             **kwargs) -> Tensor:
         """(B, n_action_steps, action_dim) normalized actions from the current step on.
 
         Uses the filled observation queues when ``select_action`` populated them, else the batch
@@ -496,7 +497,8 @@ class FlowDiffusion3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                      flow_noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+                      flow_noise: Tensor | None = None, generator: torch.Generator | None = None,
+                      **kwargs) -> Tensor:
         """One action (B, action_dim); a new chunk is generated every ``n_action_steps`` calls."""
         batch = {k: v for k, v in batch.items() if k != ACTION}
         self._check_inputs(batch, with_time=False)
