@@ -1,0 +1,42 @@
+"""aloha_3d through LeRobot's own tools: record -> LeRobotDataset -> built-in ACT -> lerobot-eval."""
+
+import json
+
+import pytest
+
+from lerobot_flowpolicies.common import keys
+from tests.conftest import run_cli
+
+ALOHA_SMALL = ["--env.type=aloha_3d", "--env.task=AlohaTransferCube-v0", "--env.image_height=48",
+               "--env.image_width=64", "--env.num_points=128"]
+
+
+@pytest.mark.slow
+def test_record_train_act_and_eval_aloha_3d(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "aloha_joint"
+    run_cli(["flowpolicies-record", *ALOHA_SMALL, "--env.control=joint", "--num_episodes=1",
+             "--dataset.repo_id=local/aloha_joint", f"--dataset.root={root}", "--scene_flow=true"])
+    ds = LeRobotDataset("local/aloha_joint", root=root)
+    assert ds.num_episodes == 1 and ds[0][keys.ACTION].shape == (14,)
+    assert ds[0][keys.FLOW_DISPLACEMENTS].shape == (16, 100, 3)
+    # the carried cube moves: some query points have non-zero labelled flow during the episode
+    moving = max(float(ds[i][keys.FLOW_DISPLACEMENTS].abs().sum()) for i in range(100, len(ds), 40))
+    assert moving > 0
+    features = json.dumps({
+        keys.OBS_STATE: {"type": "STATE", "shape": [14]},
+        keys.rgb_key("top"): {"type": "VISUAL", "shape": [3, 48, 64]},
+    })
+    out = tmp_path / "act"
+    run_cli(["lerobot-train", "--policy.type=act", "--policy.pretrained_backbone_weights=null",
+             "--dataset.repo_id=local/aloha_joint", f"--dataset.root={root}", "--policy.device=cpu",
+             "--policy.push_to_hub=false", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
+             f"--output_dir={out}", "--wandb.enable=false", "--policy.dim_model=64", "--policy.n_heads=2",
+             "--policy.dim_feedforward=128", "--policy.chunk_size=8", "--policy.n_action_steps=8",
+             f"--policy.input_features={features}"])
+    eval_dir = tmp_path / "eval"
+    run_cli(["lerobot-eval", f"--policy.path={out}/checkpoints/last/pretrained_model", *ALOHA_SMALL,
+             "--env.episode_length=8", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+             f"--output_dir={eval_dir}"])
+    assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
