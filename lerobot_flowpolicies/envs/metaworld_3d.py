@@ -177,6 +177,11 @@ class MetaWorld3DEnv(gym.Env):
         if seed is not None:
             self._env.seed(seed)
         raw_obs, _ = self._env.reset()
+        # Meta-World's reset writes qpos without forward kinematics: body poses (and so the first
+        # rendered frame and its scene-flow labels) would still show the previous episode's objects.
+        import mujoco
+
+        mujoco.mj_forward(self._env.model, self._env.data)
         self.last_raw_obs = raw_obs
         return raw_obs
 

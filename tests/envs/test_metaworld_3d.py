@@ -75,3 +75,12 @@ def test_config_features_and_vector_env():
     obs, _ = vec.reset(seed=[0])
     assert obs["point_cloud"].shape == (1, 64, 6)
     vec.close()
+
+
+def test_first_frame_after_reset_shows_the_new_episode(env):
+    """Reset must run forward kinematics: otherwise frame 0 (and its flow labels) shows the last episode."""
+    env.reset(seed=0)
+    env.reset(seed=1)
+    before = env.body_poses()[:, :3].copy()
+    env.step_physics(np.zeros(4, dtype=np.float32))
+    assert np.abs(env.body_poses()[:, :3] - before).max() < 0.01
