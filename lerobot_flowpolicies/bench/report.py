@@ -99,11 +99,11 @@ def speed_table(rows: list[dict]) -> str:
     if not rows:
         return "_No latency results yet._\n"
     out = ["| policy | device | batch | chunk ms (median) | chunk ms (p90) | select_action ms (steady) | "
-           "vs baseline | speedup | params (M) | train samples/s (batch) | machine |",
+           "vs baseline | speedup | trainable params (M) | train samples/s (batch) | machine |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (machine_label(r["machine"]) if isinstance(r["machine"], dict) else str(r["machine"]),
                                          r["device"], r["batch_size"], _policy_name(r))):
-        params = r.get("params")
+        params = r.get("trainable_params", r.get("params"))
         tput = r.get("train_samples_per_s")
         machine = machine_label(r["machine"]) if isinstance(r["machine"], dict) else r["machine"]
         params_s = f"{params / 1e6:.2f}" if params is not None else "–"

@@ -309,10 +309,11 @@ class Bench:
             f"--policy.device={self.cfg.device}",
             "--policy.push_to_hub=false",
         ]
-        if p.input_keys:
-            feats = select_input_features(ds.info.get("features", {}), p.input_keys, p.exclude_input_keys) if ds.info.get(
-                "features") else {}
+        if p.input_keys and ds.info.get("features"):
+            feats = select_input_features(ds.info["features"], p.input_keys, p.exclude_input_keys)
             cmd.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
+        elif p.input_keys:  # dry run before recording: show what will be selected
+            cmd.append(f"--policy.input_features=<{p.input_keys} minus {p.exclude_input_keys}, from the dataset>")
         train = {
             "batch_size": self.cfg.batch_size,
             "num_workers": self.cfg.num_workers,
@@ -470,7 +471,10 @@ class Bench:
             print(shlex.join(cmd))
             return {"overall": {"pc_success": 0.0, "n_episodes": n_episodes}}, shlex.join(cmd), 0.0
         _move_aside(out_dir)
-        res = self._run(cmd, out_dir.parent / f"{out_dir.name}.log", desc, b"Stepping through eval batches")
+        n_batches = math.ceil(n_episodes / max(1, min(self.cfg.eval_batch_size, n_episodes)))
+        # Few batches: follow the steps of the rollout in progress, else the batches done.
+        pattern = b"Running rollout" if n_batches <= 3 else b"Stepping through eval batches"
+        res = self._run(cmd, out_dir.parent / f"{out_dir.name}.log", desc, pattern)
         if res.returncode != 0 or not info_path.exists():
             raise self._fail(f"lerobot-eval of {checkpoint}", res)
         _write_json(out_dir / "bench_eval.json", {"wall_s": res.wall_s, "command": shlex.join(cmd)})
