@@ -26,7 +26,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from lerobot_flowpolicies.common.geometry import point_cloud_numpy  # noqa: E402
+from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
 
@@ -282,32 +282,12 @@ class Aloha3DEnv(gym.Env):
     def _observe(self) -> dict[str, Any]:
         frames = self._rig.render(self._data, segmentation=self.segmentation)
         self.last_frames = frames
-        depths = [frames[c].depth for c in self.cameras]
-        colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in self.cameras]
-        if self.segmentation:
-            body_of_geom = np.append(self._model.geom_bodyid, -1)  # seg -1 -> body -1
-            colors = [
-                np.concatenate([col, body_of_geom[frames[c].segmentation][..., None].astype(np.float32)], -1)
-                for col, c in zip(colors, self.cameras, strict=True)
-            ]
-        cloud, _ = point_cloud_numpy(
-            depths, [frames[c].intrinsics for c in self.cameras], [frames[c].extrinsics for c in self.cameras],
-            self.num_points, colors=colors, bounds_min=self.bounds[0], bounds_max=self.bounds[1],
-            zfar=self._rig.zfar,
+        obs, self.last_point_body_ids = camera_observation(
+            frames, self.cameras, self.num_points, self.bounds, self._rig.zfar,
+            self._model.geom_bodyid if self.segmentation else None,
         )
-        if self.segmentation:
-            self.last_point_body_ids = cloud[:, 6].astype(np.int64)
-            cloud = cloud[:, :6]
-        obs = {
-            "pixels": {c: frames[c].rgb for c in self.cameras},
-            "agent_pos": self.qpos14(),
-            "point_cloud": cloud,
-            "ee_pose": self.ee_pose(),
-        }
-        for c in self.cameras:
-            obs[f"depth.{c}"] = frames[c].depth[..., None]
-            obs[f"intrinsics.{c}"] = frames[c].intrinsics
-            obs[f"extrinsics.{c}"] = frames[c].extrinsics
+        obs["agent_pos"] = self.qpos14()
+        obs["ee_pose"] = self.ee_pose()
         return obs
 
     # -- gym API ------------------------------------------------------------------------------

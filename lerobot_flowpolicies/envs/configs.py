@@ -111,12 +111,11 @@ class MetaWorld3DEnvConfig(Env3DConfig):
         if self.task is None:
             raise ValueError("metaworld_3d needs --env.task (a v3 task such as drawer-open-v3, or a difficulty group)")
         tasks = expand_metaworld_tasks(self.task)
-        kwargs = self.gym_kwargs
         out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
         for group in [s.strip() for s in self.task.split(",") if s.strip()]:
             names = expand_metaworld_tasks(group)
             out[group] = {
-                tid: self._vector_env([_MetaWorldFactory(name, kwargs) for _ in range(n_envs)], n_envs, use_async_envs)
+                tid: self._vector_env([_SingleEnvFactory(self, name) for _ in range(n_envs)], n_envs, use_async_envs)
                 for tid, name in enumerate(names)
             }
         assert sum(len(v) for v in out.values()) == len(tasks)
@@ -126,19 +125,6 @@ class MetaWorld3DEnvConfig(Env3DConfig):
         from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
 
         return MetaWorld3DEnv(task or self.task, segmentation=segmentation, **self.gym_kwargs)
-
-
-@dataclass
-class _MetaWorldFactory:
-    """Picklable env factory (forkserver workers rebuild the env themselves)."""
-
-    task: str
-    kwargs: dict
-
-    def __call__(self):
-        from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
-
-        return MetaWorld3DEnv(self.task, **self.kwargs)
 
 
 @EnvConfig.register_subclass("aloha_3d")
@@ -196,7 +182,7 @@ class Aloha3DEnvConfig(Env3DConfig):
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        factories = [_AlohaFactory(self.task, self.gym_kwargs) for _ in range(n_envs)]
+        factories = [_SingleEnvFactory(self, self.task) for _ in range(n_envs)]
         return {self.task: {0: self._vector_env(factories, n_envs, use_async_envs)}}
 
     def make_single_env(self, task: str | None = None, segmentation: bool = False):
@@ -206,13 +192,11 @@ class Aloha3DEnvConfig(Env3DConfig):
 
 
 @dataclass
-class _AlohaFactory:
-    """Picklable env factory (forkserver workers rebuild the env themselves)."""
+class _SingleEnvFactory:
+    """Picklable env factory: forkserver workers rebuild the env from its config themselves."""
 
+    config: Env3DConfig
     task: str
-    kwargs: dict
 
     def __call__(self):
-        from lerobot_flowpolicies.envs.aloha_3d import Aloha3DEnv
-
-        return Aloha3DEnv(self.task, **self.kwargs)
+        return self.config.make_single_env(self.task)

@@ -12,8 +12,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_flowpolicies.common.geometry import point_cloud_numpy
 from lerobot_flowpolicies.envs.cameras import CameraRig
+from lerobot_flowpolicies.envs.observation import camera_observation
 from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
 
 # DP3 / LeRobot move `corner2` to this position so the workspace fills the view.
@@ -128,32 +128,12 @@ class MetaWorld3DEnv(gym.Env):
         self.last_raw_obs = raw_obs
         frames = self._rig.render(self._env.data, segmentation=self.segmentation)
         self.last_frames = frames
-        depths = [frames[c].depth for c in self.cameras]
-        colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in self.cameras]
-        if self.segmentation:
-            body_of_geom = np.append(self._env.model.geom_bodyid, -1)  # seg -1 -> body -1
-            colors = [
-                np.concatenate([col, body_of_geom[frames[c].segmentation][..., None].astype(np.float32)], -1)
-                for col, c in zip(colors, self.cameras, strict=True)
-            ]
-        cloud, _ = point_cloud_numpy(
-            depths, [frames[c].intrinsics for c in self.cameras], [frames[c].extrinsics for c in self.cameras],
-            self.num_points, colors=colors, bounds_min=self.bounds[0], bounds_max=self.bounds[1],
-            zfar=self._rig.zfar,
+        obs, self.last_point_body_ids = camera_observation(
+            frames, self.cameras, self.num_points, self.bounds, self._rig.zfar,
+            self._env.model.geom_bodyid if self.segmentation else None,
         )
-        if self.segmentation:
-            self.last_point_body_ids = cloud[:, 6].astype(np.int64)
-            cloud = cloud[:, :6]
-        obs = {
-            "pixels": {c: frames[c].rgb for c in self.cameras},
-            "agent_pos": raw_obs[:STATE_DIM].astype(np.float64),
-            "point_cloud": cloud,
-            "ee_pose": self.ee_pose(),
-        }
-        for c in self.cameras:
-            obs[f"depth.{c}"] = frames[c].depth[..., None]
-            obs[f"intrinsics.{c}"] = frames[c].intrinsics
-            obs[f"extrinsics.{c}"] = frames[c].extrinsics
+        obs["agent_pos"] = raw_obs[:STATE_DIM].astype(np.float64)
+        obs["ee_pose"] = self.ee_pose()
         return obs
 
     def ee_pose(self) -> np.ndarray:

@@ -1,0 +1,42 @@
+"""The observation dict every 3D env emits, built from rendered camera frames in one place."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_flowpolicies.common.geometry import point_cloud_numpy
+from lerobot_flowpolicies.envs.cameras import CameraFrame
+
+
+def camera_observation(
+    frames: dict[str, CameraFrame],
+    cameras: tuple[str, ...],
+    num_points: int,
+    bounds: tuple,
+    zfar: float,
+    geom_body_ids: np.ndarray | None = None,
+) -> tuple[dict, np.ndarray | None]:
+    """RGB, depth, calibration and the cropped FPS point cloud; plus each point's body id when
+    ``geom_body_ids`` (model.geom_bodyid) is given and the frames carry segmentation."""
+    colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in cameras]
+    if geom_body_ids is not None:
+        body_of_geom = np.append(geom_body_ids, -1)  # segmentation -1 (no geom) -> body -1
+        colors = [
+            np.concatenate([col, body_of_geom[frames[c].segmentation][..., None].astype(np.float32)], -1)
+            for col, c in zip(colors, cameras, strict=True)
+        ]
+    cloud, _ = point_cloud_numpy(
+        [frames[c].depth for c in cameras], [frames[c].intrinsics for c in cameras],
+        [frames[c].extrinsics for c in cameras], num_points, colors=colors,
+        bounds_min=bounds[0], bounds_max=bounds[1], zfar=zfar,
+    )
+    body_ids = None
+    if geom_body_ids is not None:
+        body_ids = cloud[:, 6].astype(np.int64)
+        cloud = cloud[:, :6]
+    obs = {"pixels": {c: frames[c].rgb for c in cameras}, "point_cloud": cloud}
+    for c in cameras:
+        obs[f"depth.{c}"] = frames[c].depth[..., None]
+        obs[f"intrinsics.{c}"] = frames[c].intrinsics
+        obs[f"extrinsics.{c}"] = frames[c].extrinsics
+    return obs, body_ids
