@@ -119,6 +119,19 @@ def test_layered_codebook_quantize_gradient_reaches_used_codes_only():
     assert cb.weight.grad.abs().sum() == 4.0
 
 
+def test_dead_codes_are_restarted_onto_inputs():
+    cb = LayeredCodebook(layers=1, num_codes=4, dim=2)
+    with torch.no_grad():
+        cb.weight.copy_(torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [9.0, 9.0]]]))
+    x = torch.tensor([[[0.1, 0.0], [0.9, 0.1], [0.0, 0.8]]])
+    idx = cb.quantize(x)[1]
+    assert idx.tolist() == [[0, 1, 2]]
+    restarted = [cb.restart_dead(x, idx, decay=0.5, threshold=0.1) for _ in range(4)]
+    assert restarted == [0, 0, 0, 1]  # code 3's use EMA: 0.5, 0.25, 0.125, 0.0625 < 0.1
+    assert any(torch.equal(cb.weight[0, 3], row) for row in x[0])  # moved onto a current input
+    assert cb.usage[0, 3] == 1.0
+
+
 def test_perplexity():
     assert perplexity(torch.tensor([0, 1, 2, 3]), 8).item() == pytest.approx(4.0)
     assert perplexity(torch.tensor([5, 5, 5]), 8).item() == pytest.approx(1.0)
@@ -227,7 +240,8 @@ def test_forward_backward_and_select_action(flags):
     loss.backward()
     grads = {name: p.grad for name, p in policy.model.named_parameters()}
     assert all(g is not None and torch.isfinite(g).all() for g in grads.values()), [k for k, g in grads.items() if g is None]
-    for key in ("loss_diffusion", "loss_consistency", "vq_reconstruction_mse", "codebook_perplexity", "codebook_usage"):
+    for key in ("loss_diffusion", "loss_consistency", "vq_reconstruction_mse", "codebook_perplexity", "codebook_usage",
+                "codebook_restarted"):
         assert math.isfinite(info[key])
     assert len([k for k in info if k.startswith("codebook_perplexity_l")]) == cfg.num_layers
     assert 1.0 <= info["codebook_perplexity_min"] <= cfg.codebook_size

@@ -62,7 +62,12 @@ class H3DPConfig(PreTrainedConfig):
         codebook_size V=512, codebook_dim C=128: one learnable codebook per layer, shared by its scales
             (as in VAR; the paper says per-layer, not per-scale). Nearest code by Euclidean distance;
             codes filled from the first training batch's residuals (init_codebook_from_data; not in the
-            paper; random codes leave most of 512 dead). Codebook usage is logged as perplexity.
+            paper; random codes leave most of 512 dead). Codebook usage is logged as perplexity
+            (per layer, and the batch's fraction of used codes). restart_dead_codes (not in the paper;
+            standard VQ practice): a code whose moving average of uses per batch (decay
+            dead_code_decay) falls below dead_code_threshold is moved onto a random current residual;
+            without it the batch perplexity on Meta-World fell from ~90 to ~19 in 30 steps.
+        upsample_mode: how scale-k codes are brought to the finest grid (VAR: bicubic).
         Quantization is VAR's multi-scale residual VQ, the reading of the paper's "upsample + conv for
             cross-scale consistency" that its consistency loss matches exactly (multiscale_quantizer.py):
             scale k quantizes the area-downsampled residual, the codes are bicubic-upsampled and refined
@@ -146,6 +151,9 @@ class H3DPConfig(PreTrainedConfig):
     phi_kernel_size: int = 3
     phi_residual_ratio: float = 0.5
     upsample_mode: str = "bicubic"
+    restart_dead_codes: bool = True
+    dead_code_decay: float = 0.9
+    dead_code_threshold: float = 0.01
     consistency_beta: float = 0.25
     consistency_alpha: float = 1.0
     cond_proj_channels: int = 8

@@ -48,7 +48,8 @@ class H3DPObservationEncoder(nn.Module):
         self.quantizer = MultiScaleResidualQuantizer(
             L, config.codebook_size, C, scales, phi_kernel_size=config.phi_kernel_size,
             phi_residual_ratio=config.phi_residual_ratio, init_codebook_from_data=config.init_codebook_from_data,
-            upsample_mode=config.upsample_mode,
+            upsample_mode=config.upsample_mode, restart_dead_codes=config.restart_dead_codes,
+            dead_code_decay=config.dead_code_decay, dead_code_threshold=config.dead_code_threshold,
         )
         cp = config.cond_proj_channels
         self.reduce = nn.ModuleList(nn.Conv2d(C, cp, 1) for _ in range(L))
@@ -242,6 +243,7 @@ class H3DPPolicy(PreTrainedPolicy):
             "codebook_perplexity": q.perplexity.mean().item(),
             "codebook_perplexity_min": q.perplexity.min().item(),
             "codebook_usage": self._usage(q),
+            "codebook_restarted": float(q.restarted_codes),
         }
         for i, p in enumerate(q.perplexity.tolist()):
             info[f"codebook_perplexity_l{i}"] = p

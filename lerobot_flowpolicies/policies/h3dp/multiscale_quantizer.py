@@ -45,16 +45,20 @@ class QuantizerOutput:
     loss_commitment: Tensor  # (B,) mean over scales of ||f - sg(f_hat_k)||^2 (beta not applied)
     indices: list[Tensor]  # per scale: (L, B * s_h * s_w) code indices
     perplexity: Tensor  # (L,) over all scales of the batch
+    restarted_codes: int = 0  # dead codes moved onto current inputs in this (training) forward
 
 
 class MultiScaleResidualQuantizer(nn.Module):
     def __init__(self, layers: int, num_codes: int, dim: int, scales: tuple[tuple[int, int], ...],
                  phi_kernel_size: int = 3, phi_residual_ratio: float = 0.5, init_codebook_from_data: bool = True,
-                 upsample_mode: str = "bicubic"):
+                 upsample_mode: str = "bicubic", restart_dead_codes: bool = True, dead_code_decay: float = 0.9,
+                 dead_code_threshold: float = 0.01):
         super().__init__()
         if upsample_mode not in ("bicubic", "bilinear", "nearest"):
             raise ValueError(f"upsample_mode must be bicubic, bilinear or nearest, got {upsample_mode!r}")
         self.upsample_mode = upsample_mode
+        self.restart_dead_codes, self.dead_code_decay, self.dead_code_threshold = (
+            restart_dead_codes, dead_code_decay, dead_code_threshold)
         self.layers, self.num_codes, self.dim = layers, num_codes, dim
         self.scales = [tuple(int(v) for v in s) for s in scales]
         areas = [h * w for h, w in self.scales]
@@ -91,7 +95,7 @@ class MultiScaleResidualQuantizer(nn.Module):
         f_ng = f.detach()
         rest = f_ng.clone()
         f_hat = torch.zeros_like(f)
-        features, indices = [], []
+        features, indices, inputs = [], [], []
         loss_cb = f.new_zeros(b)
         loss_commit = f.new_zeros(b)
         for k, (sh, sw) in enumerate(self.scales):
@@ -100,6 +104,7 @@ class MultiScaleResidualQuantizer(nn.Module):
             if init:
                 self.codebook.init_from_data(x, self._init_bounds[k], self._init_bounds[k + 1])
             codes, idx = self.codebook.quantize(x)
+            inputs.append(x)
             z = codes.view(L, b, sh, sw, c).permute(1, 0, 4, 2, 3)
             up = z if (sh, sw) == (h, w) else self._upsample(z.flatten(0, 1), (h, w)).view(b, L, c, h, w)
             u = self._apply_phi(k, up)
@@ -114,4 +119,9 @@ class MultiScaleResidualQuantizer(nn.Module):
         n = len(self.scales)
         all_idx = torch.cat(indices, dim=1)
         ppl = torch.stack([perplexity(all_idx[i], self.num_codes) for i in range(L)])
-        return QuantizerOutput(features, loss_cb / n, loss_commit / n, indices, ppl)
+        restarted = 0
+        if self.training and self.restart_dead_codes:
+            # After the losses: the codes this batch used are already in the graph; moved codes act next step.
+            restarted = self.codebook.restart_dead(torch.cat(inputs, dim=1), all_idx, self.dead_code_decay,
+                                                   self.dead_code_threshold)
+        return QuantizerOutput(features, loss_cb / n, loss_commit / n, indices, ppl, restarted)

@@ -38,6 +38,9 @@ class LayeredCodebook(nn.Module):
     The codebook is filled from data on the first training batch (`init_from_data`), as k-means-style
     VQ implementations do: with random initial codes most of 512 codes are never nearest to anything
     and stay dead. ``initialized`` is a buffer, so a loaded checkpoint is never re-initialized.
+    `restart_dead` keeps an exponential moving average of each code's use and moves codes that fell
+    out of use onto random current inputs (the usual dead-code restart of VQ training): on Meta-World
+    frames the batch perplexity fell from ~90 to ~19 of 512 codes in 30 steps without it.
     """
 
     def __init__(self, layers: int, num_codes: int, dim: int):
@@ -45,6 +48,7 @@ class LayeredCodebook(nn.Module):
         self.layers, self.num_codes, self.dim = layers, num_codes, dim
         self.weight = nn.Parameter(torch.empty(layers, num_codes, dim).uniform_(-1.0 / num_codes, 1.0 / num_codes))
         self.register_buffer("initialized", torch.zeros((), dtype=torch.bool))
+        self.register_buffer("usage", torch.ones(layers, num_codes))
 
     def quantize(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """x (L, N, C) -> (codes (L, N, C) looked up with gradient to the codebook, indices (L, N))."""
@@ -65,3 +69,25 @@ class LayeredCodebook(nn.Module):
         rows = rows.to(x.device)
         picked = torch.gather(x, 1, rows.unsqueeze(-1).expand(-1, -1, self.dim))
         self.weight.data[:, start:stop] = picked + 1e-3 * picked.std().clamp(min=1e-6) * torch.randn_like(picked)
+
+    @torch.no_grad()
+    def restart_dead(self, x: Tensor, indices: Tensor, decay: float = 0.9, threshold: float = 0.01) -> int:
+        """Update the use EMA with this batch's indices (L, N) and move dead codes onto rows of x (L, N, C).
+
+        A code is dead when its EMA of uses per batch drops below ``threshold``; its EMA is reset to 1 so
+        it gets time to be picked. Returns how many codes were restarted (all layers).
+        """
+        counts = torch.stack([torch.bincount(indices[i], minlength=self.num_codes) for i in range(self.layers)]).float()
+        self.usage.mul_(decay).add_(counts, alpha=1.0 - decay)
+        dead = self.usage < threshold
+        total = int(dead.sum())
+        if total == 0 or x.shape[1] == 0:
+            return 0
+        for layer in range(self.layers):
+            codes = dead[layer].nonzero().squeeze(1)
+            if codes.numel() == 0:
+                continue
+            rows = torch.randint(0, x.shape[1], (codes.numel(),), device=x.device)
+            self.weight.data[layer, codes] = x[layer, rows]
+            self.usage[layer, codes] = 1.0
+        return total
