@@ -189,7 +189,10 @@ def plot_latency(rows: list[dict], plots_dir: Path) -> list[Path]:
     for r in rows:
         by_dev[r["device"]].append(r)
     for device, group in sorted(by_dev.items()):
-        # One bar per policy: the latest measurement at the smallest batch size.
+        # One bar per policy: the latest measurement at the smallest batch size, on the machine of
+        # the newest row (bars from different machines are not comparable).
+        newest = max(group, key=lambda r: r.get("created", ""))
+        group = [r for r in group if r.get("machine") == newest.get("machine")]
         b = min(r["batch_size"] for r in group)
         latest: dict[str, dict] = {}
         for r in sorted(group, key=lambda r: r.get("created", "")):
@@ -201,7 +204,7 @@ def plot_latency(rows: list[dict], plots_dir: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(names) + 2), 3.0))
         ax.bar(names, med, yerr=[[0] * len(names), p90], capsize=3, color="tab:blue")
         ax.set_ylabel("predict_action_chunk (ms)")
-        ax.set_title(f"chunk latency on {device}, batch {b} (bar: median, whisker: p90)", fontsize=9)
+        ax.set_title(f"chunk latency, {device}, batch {b}, {machine_label(newest['machine']) if isinstance(newest['machine'], dict) else newest['machine']}\n(bar: median, whisker: p90)", fontsize=8)
         ax.tick_params(axis="x", labelrotation=20, labelsize=8)
         fig.tight_layout()
         path = plots_dir / f"latency_{device}.png"
