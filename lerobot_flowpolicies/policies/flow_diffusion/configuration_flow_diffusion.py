@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.common.keys import (
     OBS_POINT_CLOUD,
     OBS_STATE,
@@ -27,7 +28,7 @@ IMAGES_PREFIX = "observation.images."
 
 @PreTrainedConfig.register_subclass("3dfdp")
 @dataclass
-class FlowDiffusion3DConfig(PreTrainedConfig):
+class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     """3D FDP: a scene-flow diffusion predicts how M query points will move, an action diffusion acts on it.
 
     Defaults are the paper's (METHODS.md, 3D FDP); ``configs/policies/3dfdp_cpu.json`` shrinks the
@@ -232,29 +233,9 @@ class FlowDiffusion3DConfig(PreTrainedConfig):
             raise ValueError(f"flow_viz_every must be >= 1, got {self.flow_viz_every}")
 
     # -- LeRobot contract ----------------------------------------------------------------------
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
-            lr=self.optimizer_lr,
-            betas=self.optimizer_betas,
-            eps=self.optimizer_eps,
-            weight_decay=self.optimizer_weight_decay,
-            grad_clip_norm=self.optimizer_grad_clip_norm,
-        )
-
-    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
-        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
-
-    @property
-    def observation_delta_indices(self) -> list[int]:
-        return list(range(1 - self.n_obs_steps, 1))
-
     @property
     def action_delta_indices(self) -> list[int]:
         return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
 
     @property
     def point_cloud_channels(self) -> int:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
+from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.common import keys
 
 ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
@@ -23,7 +24,7 @@ class FlowMatchActorInputError(ValueError):
 
 @PreTrainedConfig.register_subclass("3dfa")
 @dataclass
-class FlowMatchActor3DConfig(PreTrainedConfig):
+class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     """3D FlowMatch Actor: flow matching over end-effector trajectories with a 3D-rotary transformer.
 
     Inputs (per camera ``<cam>``): ``observation.images.<cam>`` RGB, ``observation.images.<cam>_depth``
@@ -186,28 +187,8 @@ class FlowMatchActor3DConfig(PreTrainedConfig):
 
     # -- LeRobot hooks -------------------------------------------------------------------------
     @property
-    def observation_delta_indices(self) -> list:
-        return list(range(1 - self.n_obs_steps, 1))
-
-    @property
     def action_delta_indices(self) -> list:
         return list(range(self.horizon))
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
-            lr=self.optimizer_lr,
-            betas=tuple(self.optimizer_betas),
-            eps=self.optimizer_eps,
-            weight_decay=self.optimizer_weight_decay,
-            grad_clip_norm=self.optimizer_grad_clip_norm,
-        )
-
-    def get_scheduler_preset(self):
-        return None  # constant learning rate, as the authors
 
     @property
     def resolved_num_inference_steps(self) -> int:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.common.keys import DEPTH_UNIT_SCALE, OBS_STATE, depth_key, rgb_key
 
 RGB_PREFIX = "observation.images."
@@ -18,7 +19,7 @@ DEPTH_SUFFIX = "_depth"
 
 @PreTrainedConfig.register_subclass("h3dp")
 @dataclass
-class H3DPConfig(PreTrainedConfig):
+class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
     """H3DP: depth layers -> per-layer multi-scale VQ features -> coarse-to-fine conditioned diffusion.
 
     Inputs: one camera's RGB `observation.images.<camera>` (3, H, W) in [0, 1], its depth
@@ -284,26 +285,7 @@ class H3DPConfig(PreTrainedConfig):
         if self.action_feature is None:
             raise ValueError("h3dp needs an 'action' output feature")
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
-            lr=self.optimizer_lr,
-            betas=self.optimizer_betas,
-            eps=self.optimizer_eps,
-            weight_decay=self.optimizer_weight_decay,
-            grad_clip_norm=self.optimizer_grad_clip_norm,
-        )
-
-    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
-        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
-
-    @property
-    def observation_delta_indices(self) -> list:
-        return list(range(1 - self.n_obs_steps, 1))
-
     @property
     def action_delta_indices(self) -> list:
         return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
 
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
