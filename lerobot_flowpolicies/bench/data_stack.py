@@ -95,7 +95,7 @@ def readme_section(result: dict) -> str:
         f"Measured {result['date']} on {machine_label(m)}, commit "
         f"`{result['commit'][:10]}`, with `{result['command']}`.",
         "",
-        "| task | metaworld_3d step (ms) | stock `metaworld` step (ms) | ratio | expert acceptance | recording (frames/s) | flow labels within 2 mm | median flow error (mm) |",
+        "| task | metaworld_3d step (ms) | stock `metaworld` step (ms) | ratio | expert acceptance | recording (frames/s) | flow labels within 2 mm | median flow error (µm) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     steps = {r["task"]: r for r in result["step_time"]}
@@ -107,13 +107,15 @@ def readme_section(result: dict) -> str:
             f"| {task} | {s['metaworld_3d_step_ms']:.1f} | {s['stock_metaworld_step_ms']:.1f} | "
             f"{s['ratio_ours_over_stock']:.2f} | {a['accepted']}/{a['seeds']} | "
             f"{r['frames_per_s']:.1f} ({r['num_workers']} workers) | "
-            f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']} | {r['flow_error_median_mm']:.3f} |"
+            f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']} | {1000 * r['flow_error_median_mm']:.2f} |"
             if s and a and r else f"| {task} | - | - | - | - | - | - | - |"
         )
     lines.append("")
     lines.append(
-        "Step time: same process, same seed and actions; stock renders one 480x480 RGB image, ours 128x128 RGB + "
-        "depth + the point cloud (unproject, crop, FPS to 1024). Flow accuracy: labelled future positions of "
+        "Step time: same process, same seed and actions, on a machine shared with other jobs (so the ratio, "
+        "not the absolute time, is the figure); stock renders one 480x480 RGB image, ours 128x128 RGB + "
+        "depth + the point cloud (unproject, crop, FPS to 1024). A point counts as wrong when the ray meets its body "
+        "at another distance, which includes points hidden by another part of the same body at t+k. Flow accuracy: labelled future positions of "
         "points on moving bodies vs a fresh MuJoCo ray cast at t+4/8/16 (`lerobot_flowpolicies/data/flow_check.py`)."
     )
     return "\n".join(lines)
@@ -129,6 +131,7 @@ def update_readme(section: str, readme: Path = REPO_ROOT / "README.md"):
 
 
 def main(argv=None):
+    """Runs every measurement; ``--readme_only`` re-renders the README section from the saved JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     p.add_argument("--episodes", type=int, default=10)
@@ -137,7 +140,13 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out_dir", default="outputs/data_stack")
     p.add_argument("--results", default=str(REPO_ROOT / "docs/results/data_stack.json"))
+    p.add_argument("--readme_only", action="store_true")
     args = p.parse_args(argv)
+    if args.readme_only:
+        section = readme_section(json.loads(Path(args.results).read_text()))
+        update_readme(section)
+        print(section)
+        return
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -148,7 +157,7 @@ def main(argv=None):
     result = {
         "kind": "data_stack", "date": datetime.date.today().isoformat(), "tasks": tasks,
         "commit": git_commit(), "machine": machine, "packages": package_versions(),
-        "command": "python -m lerobot_flowpolicies.bench.data_stack " + " ".join(argv or []),
+        "command": " ".join(["python -m lerobot_flowpolicies.bench.data_stack", *(argv or [])]),
         "step_time": [step_time_ratio(t, args.steps) for t in tasks],
         "expert_acceptance": [expert_acceptance(t, args.acceptance_seeds) for t in tasks],
         "recording": [record_and_check(t, Path(args.out_dir) / t, args.episodes, args.workers) for t in tasks],
