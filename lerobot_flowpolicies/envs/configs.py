@@ -25,9 +25,28 @@ class Env3DConfig(EnvConfig):
     # dataset's `--dataset.depth_output_unit` (LeRobot's default is millimetres).
     depth_unit: str = "mm"
 
+    # Workspace crop of the point cloud, world metres.
+    point_cloud_bounds_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, 0.0])
+    point_cloud_bounds_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    # Size of `render()` frames (eval videos).
+    visualization_height: int = 256
+    visualization_width: int = 256
+
     state_dim: int = 0
     action_dim: int = 0
     ee_pose_dim: int = 0
+
+    def _common_gym_kwargs(self) -> dict:
+        return {
+            "cameras": tuple(self.cameras),
+            "image_height": self.image_height,
+            "image_width": self.image_width,
+            "num_points": self.num_points,
+            "point_cloud_bounds": (tuple(self.point_cloud_bounds_min), tuple(self.point_cloud_bounds_max)),
+            "episode_length": self.episode_length,
+            "visualization_height": self.visualization_height,
+            "visualization_width": self.visualization_width,
+        }
 
     def _build_features(self):
         h, w = self.image_height, self.image_width
@@ -94,16 +113,7 @@ class MetaWorld3DEnvConfig(Env3DConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {
-            "cameras": tuple(self.cameras),
-            "image_height": self.image_height,
-            "image_width": self.image_width,
-            "num_points": self.num_points,
-            "point_cloud_bounds": (tuple(self.point_cloud_bounds_min), tuple(self.point_cloud_bounds_max)),
-            "episode_length": self.episode_length,
-            "visualization_height": self.visualization_height,
-            "visualization_width": self.visualization_width,
-        }
+        return self._common_gym_kwargs()
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
         from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
@@ -169,15 +179,8 @@ class Aloha3DEnvConfig(Env3DConfig):
     @property
     def gym_kwargs(self) -> dict:
         return {
+            **self._common_gym_kwargs(),
             "control": self.control,
-            "cameras": tuple(self.cameras),
-            "image_height": self.image_height,
-            "image_width": self.image_width,
-            "num_points": self.num_points,
-            "point_cloud_bounds": (tuple(self.point_cloud_bounds_min), tuple(self.point_cloud_bounds_max)),
-            "episode_length": self.episode_length,
-            "visualization_height": self.visualization_height,
-            "visualization_width": self.visualization_width,
             "antialias": self.antialias,
         }
 
