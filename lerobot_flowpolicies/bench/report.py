@@ -116,7 +116,25 @@ def speed_table(rows: list[dict]) -> str:
     out.append("")
     out.append("`speedup` = the baseline's median chunk latency / this policy's, measured in the same process on "
                "the same observations (ratios are meaningful on a shared machine; absolute times are not).")
+    out.append("")
+    out.extend(provenance_lines(rows))
     return "\n".join(out) + "\n"
+
+
+def provenance_lines(rows: list[dict]) -> list[str]:
+    """Which command produced which rows, when, at which commit (one line per distinct command)."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        cmd = r.get("command") or "; ".join(r.get("commands") or []) or "unknown command"
+        groups.setdefault(cmd, []).append(r)
+    lines = []
+    for cmd, members in groups.items():
+        dates = sorted({str(m.get("created", ""))[:10] for m in members if m.get("created")})
+        commits = sorted({str(m.get("commit", ""))[:10] for m in members})
+        names = ", ".join(sorted({_policy_name(m) for m in members}))
+        lines.append(f"- {names}: measured {', '.join(dates) or 'on an unknown date'} at commit "
+                     f"{', '.join(commits)} with `{cmd}`")
+    return lines
 
 
 # -- plots -----------------------------------------------------------------------------------------
