@@ -164,16 +164,20 @@ def plot_success(rows: list[dict], plots_dir: Path) -> list[Path]:
             xs = [j + (i - (len(policies) - 1) / 2) * width for j in range(len(tasks))]
             ax.bar(xs, means, width, yerr=errs, label=pol, capsize=2)
         ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right", fontsize=8)
-        ax.set_ylabel("success (%)")
-        ax.set_ylim(0, 105)
-        ax.set_title(f"{env}, protocol {preset}", fontsize=9)
         ax.legend(fontsize=7, loc="upper right")
-        fig.tight_layout()
-        path = plots_dir / f"success_{preset}_{env}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save_success_axes(plt, fig, ax, f"{env}, protocol {preset}",
+                                        plots_dir / f"success_{preset}_{env}.png"))
     return paths
+
+
+def _save_success_axes(plt, fig, ax, title: str, path: Path) -> Path:
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plot_curves(rows: list[dict], plots_dir: Path) -> list[Path]:
@@ -188,15 +192,9 @@ def plot_curves(rows: list[dict], plots_dir: Path) -> list[Path]:
             pts = sorted((p["step"], 100 * p["success_rate"]) for p in r["curve"])
             ax.plot(*zip(*pts), marker="o", ms=3, label=f"{_policy_name(r)} {r['task']} s{r['seed']}")
         ax.set_xlabel("training step")
-        ax.set_ylabel("success (%)")
-        ax.set_ylim(0, 105)
-        ax.set_title(f"success vs step: {env}, protocol {preset}", fontsize=9)
         ax.legend(fontsize=6)
-        fig.tight_layout()
-        path = plots_dir / f"curve_{preset}_{env}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save_success_axes(plt, fig, ax, f"success vs step: {env}, protocol {preset}",
+                                        plots_dir / f"curve_{preset}_{env}.png"))
     return paths
 
 
