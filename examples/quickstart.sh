@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The README's main job on its embedded default; sets up .venv on first use.
+# The README's main job: record scripted demos of an easy Meta-World task, train a CPU-size 3D policy,
+# evaluate it, print the success rate and write an eval video (sets up .venv on first use).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/../.ci/setup.sh"
-.venv/bin/flowpolicies-record --env.type=metaworld_3d --env.task=drawer-open-v3 --num_episodes=2 \
-    --dataset.repo_id=local/quickstart_drawer --dataset.root=outputs/datasets/quickstart_drawer --overwrite=true "$@"
+exec .venv/bin/flowpolicies-bench quickstart "$@"
