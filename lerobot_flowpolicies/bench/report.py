@@ -235,8 +235,26 @@ def _rel(path: Path, start: Path) -> str:
     return Path(os.path.relpath(path, start)).as_posix()
 
 
+def run_provenance_lines(rows: list[dict]) -> list[str]:
+    """Per success row: the harness command that reproduces it, date, commit, machine and budget used
+    (the exact record / train / eval commands are in the row's JSON under `commands`)."""
+    lines = []
+    for r in sorted(rows, key=lambda r: (r.get("preset", ""), _policy_name(r), r["task"], r["seed"])):
+        cmd = (f"flowpolicies-bench run --config_path=configs/protocols/{r.get('preset')}.json "
+               f"--policies='[{_policy_name(r)}]' --tasks='[{r['task']}]' --seeds='[{r['seed']}]'")
+        if r.get("num_threads"):
+            cmd += f" --num_threads={r['num_threads']}"
+        machine = machine_label(r["machine"]) if isinstance(r["machine"], dict) else r["machine"]
+        early = ", stopped early by the watchdog" if r.get("stopped_early") else ""
+        lines.append(
+            f"- {_policy_name(r)} / {r['task']} / seed {r['seed']}: {str(r.get('created', ''))[:10]}, {machine}, "
+            f"commit {str(r.get('commit', ''))[:10]}, {r['train_steps']} steps in {float(r['train_wall_s']):.0f} s"
+            f"{early}: `{cmd}`")
+    return lines
+
+
 def results_section(success: list[dict], plots: list[Path], base: Path) -> str:
-    parts = [GENERATED_NOTE, "", success_tables(success)]
+    parts = [GENERATED_NOTE, "", success_tables(success), *run_provenance_lines(success), ""]
     for p in plots:
         if p.name.startswith(("success_", "curve_")):
             parts.append(f"![{p.stem}]({_rel(p, base)})")
