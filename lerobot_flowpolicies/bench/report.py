@@ -253,8 +253,34 @@ def run_provenance_lines(rows: list[dict]) -> list[str]:
     return lines
 
 
-def results_section(success: list[dict], plots: list[Path], base: Path) -> str:
-    parts = [GENERATED_NOTE, "", success_tables(success), *run_provenance_lines(success), ""]
+def load_flow_errors(results_dir: Path) -> list[dict]:
+    """3dfdp flow end-point errors on held-out episodes (kind "flow_error"), reported beside success."""
+    import json
+
+    rows = []
+    for path in sorted(Path(results_dir).glob("**/*.json")):
+        data = json.loads(path.read_text())
+        rows += [r for r in (data if isinstance(data, list) else [data]) if isinstance(r, dict) and r.get("kind") == "flow_error"]
+    return rows
+
+
+def flow_error_lines(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    lines = ["", "3dfdp flow prediction error on held-out episodes (mean end-point error of the per-step "
+             "displacements over valid query points; 'zero flow' predicts no motion):", ""]
+    for r in rows:
+        lines.append(
+            f"- {r['config'].rsplit('/', 1)[-1].removesuffix('.json')} / {r['task']}: {r['flow_epe_mm']:.2f} mm "
+            f"(zero flow {r['zero_flow_epe_mm']:.2f} mm) over {r['frames']} frames of seeds {r['heldout_seeds']}, "
+            f"{str(r.get('created', ''))[:10]}, commit {str(r.get('commit', ''))[:10]}: "
+            + "; ".join(f"`{c}`" for c in r["commands"]))
+    return lines
+
+
+def results_section(success: list[dict], plots: list[Path], base: Path, flow_errors: list[dict] | None = None) -> str:
+    parts = [GENERATED_NOTE, "", success_tables(success), *run_provenance_lines(success),
+             *flow_error_lines(flow_errors or []), ""]
     for p in plots:
         if p.name.startswith(("success_", "curve_")):
             parts.append(f"![{p.stem}]({_rel(p, base)})")
@@ -285,6 +311,7 @@ def generate(results_dir: Path, table_path: Path | None = None, plots_dir: Path 
     plots_dir = Path(plots_dir or results_dir / "plots")
     success = load_results(results_dir, "success")
     latency = load_results(results_dir, "latency")
+    flow_errors = load_flow_errors(results_dir)
     plot_paths: list[Path] = []
     if plots:
         plots_dir.mkdir(parents=True, exist_ok=True)
@@ -293,7 +320,7 @@ def generate(results_dir: Path, table_path: Path | None = None, plots_dir: Path 
     doc = ["# Benchmark results", "", GENERATED_NOTE, "",
            "Regenerate with `flowpolicies-bench report`. Each row comes from one JSON file in this folder "
            "(see `lerobot_flowpolicies/bench/results.py` for the fields).", "",
-           "## Success rates", "", results_section(success, plot_paths, base), "",
+           "## Success rates", "", results_section(success, plot_paths, base, flow_errors), "",
            "## All runs", "", run_table(success) or "_none_", "",
            "## Speed", "", speed_section(latency, plot_paths, base)]
     table_path.parent.mkdir(parents=True, exist_ok=True)
@@ -302,7 +329,7 @@ def generate(results_dir: Path, table_path: Path | None = None, plots_dir: Path 
     if readme is not None and Path(readme).exists():
         text = Path(readme).read_text()
         rbase = Path(readme).parent
-        for name, body in (("results", results_section(success, plot_paths, rbase)),
+        for name, body in (("results", results_section(success, plot_paths, rbase, flow_errors)),
                            ("speed", speed_section(latency, plot_paths, rbase))):
             text, ok = replace_section(text, name, body)
             if ok:

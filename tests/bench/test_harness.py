@@ -379,3 +379,20 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     proc2 = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert proc2.returncode == 0 and re.search(r"done, skipping", proc2.stdout), proc2.stdout[-2000:]
     assert sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*")) == repo_results
+
+
+def test_flow_error_rows_are_reported_beside_success(tmp_path):
+    import json
+
+    from lerobot_flowpolicies.bench.report import flow_error_lines, load_flow_errors
+
+    row = {"kind": "flow_error", "config": "configs/policies/3dfdp_cpu.json", "task": "button-press-v3",
+           "flow_epe_mm": 2.4456, "zero_flow_epe_mm": 2.854, "frames": 181, "heldout_seeds": [200, 201],
+           "created": "2026-12-13T18:00:00+00:00", "commit": "abcdef1234567", "commands": ["flowpolicies-record x"]}
+    (tmp_path / "flow").mkdir()
+    (tmp_path / "flow" / "f.json").write_text(json.dumps(row))
+    (tmp_path / "other.json").write_text(json.dumps({"kind": "data_stack"}))
+    rows = load_flow_errors(tmp_path)
+    assert len(rows) == 1
+    line = flow_error_lines(rows)[-1]
+    assert "3dfdp_cpu / button-press-v3: 2.45 mm (zero flow 2.85 mm)" in line and "`flowpolicies-record x`" in line
