@@ -31,7 +31,7 @@ def scene_flow_label_errors(
     import mujoco
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_flowpolicies.data.record import load_recording_meta
+    from lerobot_flowpolicies.data.record import env_from_recording, load_recording_meta
 
     meta = load_recording_meta(root)
     ds = LeRobotDataset(repo_id, root=root, episodes=[episode])
@@ -39,7 +39,7 @@ def scene_flow_label_errors(
     seed = int(np.asarray(cols["episode_seed"]).ravel()[0])
     if seed != meta["episode_seeds"][episode]:
         raise ValueError(f"episode {episode}: frame seed {seed} != recorded seed {meta['episode_seeds'][episode]}")
-    env = _make_env(meta)
+    env = env_from_recording(meta)
     camera = env.cameras[0]
     actions = np.asarray(cols[keys.ACTION])
     n = len(actions)
@@ -82,10 +82,3 @@ def scene_flow_label_errors(
                     errors.append(abs(hit - dist))
     return np.asarray(errors)
 
-
-def _make_env(meta: dict):
-    from lerobot.envs.configs import EnvConfig
-
-    cls = EnvConfig.get_choice_class(meta["env"])
-    fields = {k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}
-    return cls(**fields).make_single_env()

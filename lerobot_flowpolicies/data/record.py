@@ -291,6 +291,13 @@ def load_recording_meta(root: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
+def env_from_recording(meta: dict):
+    """A fresh single env configured exactly as the one that recorded ``meta`` (to regenerate episodes)."""
+    cls = EnvConfig.get_choice_class(meta["env"])
+    fields = {k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}
+    return cls(**fields).make_single_env()
+
+
 def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.configs import parser

@@ -39,12 +39,9 @@ def test_lerobot_loads_recorded_dataset(metaworld_dataset):
 def test_recorded_episode_regenerates_from_its_seed(metaworld_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_flowpolicies.data.record import load_recording_meta
-    from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+    from lerobot_flowpolicies.data.record import env_from_recording, load_recording_meta
 
-    meta = load_recording_meta(metaworld_dataset)
-    fields = {k: v for k, v in meta["env_config"].items() if k in MetaWorld3DEnvConfig.__dataclass_fields__}
-    env = MetaWorld3DEnvConfig(**fields).make_single_env()
+    env = env_from_recording(load_recording_meta(metaworld_dataset))
     ds = LeRobotDataset("local/mw_test", root=metaworld_dataset, episodes=[1])
     cols = ds.hf_dataset.with_format("numpy")
     obs, _ = env.reset(seed=int(np.asarray(cols["episode_seed"]).ravel()[0]))
