@@ -496,7 +496,7 @@ def test_flow_viz_hook_writes_pngs_during_rollout(tmp_path):
 
 
 # -- presets --------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["3dfdp_cpu.json", "3dfdp_cpu_noflow.json"])
+@pytest.mark.parametrize("name", ["3dfdp_cpu.json", "3dfdp_cpu_noflow.json", "3dfdp_cpu_predicted.json"])
 def test_cpu_presets_are_valid_config_overrides(name):
     from lerobot_flowpolicies.bench.presets import load_preset_file
 
