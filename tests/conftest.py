@@ -1,5 +1,6 @@
 """Shared fixtures: tests record their own small datasets; nothing touches the Hub."""
 
+import json
 import os
 import subprocess
 import sys
@@ -37,6 +38,15 @@ def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict
             f"--- stderr ---\n{proc.stderr[-8000:]}"
         )
     return proc
+
+
+def eval_one_episode(policy_path, env_args: list[str], out_dir: Path, *extra: str, timeout: float = 900) -> dict:
+    """`lerobot-eval` one episode of ``policy_path`` on CPU; returns eval_info.json after checking it counted it."""
+    run_cli(["lerobot-eval", f"--policy.path={policy_path}", *env_args, "--eval.n_episodes=1", "--eval.batch_size=1",
+             "--policy.device=cpu", f"--output_dir={out_dir}", *extra], timeout=timeout)
+    info = json.loads(next(Path(out_dir).rglob("eval_info.json")).read_text())
+    assert info["overall"]["n_episodes"] == 1
+    return info
 
 
 @pytest.fixture(scope="session")

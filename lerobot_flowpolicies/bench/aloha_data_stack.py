@@ -14,14 +14,13 @@ written after every stage so an interrupted run keeps what it measured.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from lerobot_flowpolicies.bench.machine import REPO_ROOT, git_commit, machine_info, machine_label, package_versions
+from lerobot_flowpolicies.bench.machine import REPO_ROOT, machine_label
 
 TASKS = ("AlohaTransferCube-v0", "AlohaInsertion-v0")
 CONTROLS = ("ee", "joint")
@@ -167,7 +166,7 @@ def readme_section(result: dict) -> str:
 def main(argv=None):
     """Runs every stage (reusing recorded datasets); ``--readme_only`` re-renders from the saved JSON."""
     from lerobot_flowpolicies.bench.aloha_expert_acceptance import acceptance
-    from lerobot_flowpolicies.bench.data_stack import update_readme
+    from lerobot_flowpolicies.bench.data_stack import start_stack_run, update_readme
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default=",".join(TASKS))
@@ -181,26 +180,14 @@ def main(argv=None):
     p.add_argument("--fresh", action="store_true", help="measure every stage again instead of resuming")
     p.add_argument("--redo", default="", help="comma-separated stages to measure again, e.g. step_time")
     p.add_argument("--readme_only", action="store_true")
-    args = p.parse_args(argv)
-    results = Path(args.results)
-    if args.readme_only:
-        section = readme_section(json.loads(results.read_text()))
-        update_readme(section, name="aloha-data")
-        print(section)
+    args, result = start_stack_run(p, argv, readme_section, "aloha-data", "aloha_data_stack",
+                                   "lerobot_flowpolicies.bench.aloha_data_stack")
+    if result is None:
         return
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import torch
-
-    torch.set_num_threads(1)
-    tasks = [t for t in args.tasks.split(",") if t]
+    results = Path(args.results)
+    tasks = result["tasks"]
     controls = [c for c in args.controls.split(",") if c]
     previous = json.loads(results.read_text()) if results.exists() and not args.fresh else {}
-    result = {
-        "kind": "aloha_data_stack", "date": datetime.date.today().isoformat(), "tasks": tasks,
-        "commit": git_commit(), "machine": machine_info(), "packages": package_versions(),
-        "command": " ".join(["python -m lerobot_flowpolicies.bench.aloha_data_stack", *(argv or [])]),
-    }
     # Stage-level resume: rows measured by an earlier (interrupted) run are kept, not measured again.
     redo = {s for s in args.redo.split(",") if s}
     for stage in ("step_time", "expert_acceptance", "recording", "lerobot_check"):

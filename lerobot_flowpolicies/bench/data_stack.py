@@ -131,6 +131,29 @@ def update_readme(section: str, name: str = "data", readme: Path = REPO_ROOT / "
     return found
 
 
+def start_stack_run(parser: argparse.ArgumentParser, argv, render, section: str, kind: str, module: str):
+    """Shared prologue of the data-stack scripts: ``(args, result header)``, or ``(args, None)`` after
+    ``--readme_only`` re-rendered the README section ``section`` from the saved JSON with ``render``."""
+    args = parser.parse_args(argv)
+    if args.readme_only:
+        text = render(json.loads(Path(args.results).read_text()))
+        update_readme(text, name=section)
+        print(text)
+        return args, None
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    torch.set_num_threads(1)  # timings are per core, comparable across runs
+    header = {
+        "kind": kind, "date": datetime.date.today().isoformat(),
+        "tasks": [t for t in args.tasks.split(",") if t],
+        "commit": git_commit(), "machine": machine_info(), "packages": package_versions(),
+        "command": " ".join([f"python -m {module}", *(argv or [])]),
+    }
+    return args, header
+
+
 def main(argv=None):
     """Runs every measurement; ``--readme_only`` re-renders the README section from the saved JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -142,27 +165,13 @@ def main(argv=None):
     p.add_argument("--out_dir", default="outputs/data_stack")
     p.add_argument("--results", default=str(REPO_ROOT / "docs/results/data_stack.json"))
     p.add_argument("--readme_only", action="store_true")
-    args = p.parse_args(argv)
-    if args.readme_only:
-        section = readme_section(json.loads(Path(args.results).read_text()))
-        update_readme(section)
-        print(section)
+    args, result = start_stack_run(p, argv, readme_section, "data", "data_stack", "lerobot_flowpolicies.bench.data_stack")
+    if result is None:
         return
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import torch
-
-    torch.set_num_threads(1)
-    tasks = [t for t in args.tasks.split(",") if t]
-    machine = machine_info()
-    result = {
-        "kind": "data_stack", "date": datetime.date.today().isoformat(), "tasks": tasks,
-        "commit": git_commit(), "machine": machine, "packages": package_versions(),
-        "command": " ".join(["python -m lerobot_flowpolicies.bench.data_stack", *(argv or [])]),
-        "step_time": [step_time_ratio(t, args.steps) for t in tasks],
-        "expert_acceptance": [expert_acceptance(t, args.acceptance_seeds) for t in tasks],
-        "recording": [record_and_check(t, Path(args.out_dir) / t, args.episodes, args.workers) for t in tasks],
-    }
+    tasks = result["tasks"]
+    result["step_time"] = [step_time_ratio(t, args.steps) for t in tasks]
+    result["expert_acceptance"] = [expert_acceptance(t, args.acceptance_seeds) for t in tasks]
+    result["recording"] = [record_and_check(t, Path(args.out_dir) / t, args.episodes, args.workers) for t in tasks]
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     Path(args.results).write_text(json.dumps(result, indent=2, default=str))
     section = readme_section(result)

@@ -231,15 +231,12 @@ def _eval_env_args(cfg: TrainPipelineConfig | None, dataset_meta: LeRobotDataset
         return " ".join(shlex.quote(a) for a in _env_args(cfg.env))
     root = getattr(dataset_meta, "root", None)
     if root is not None:
-        from lerobot_flowpolicies.data.record import RECORDING_META  # lazy: the recorder imports the envs
+        # lazy: the recorder imports the envs
+        from lerobot_flowpolicies.data.record import RECORDING_META, env_config_from_recording
 
         meta_file = Path(root) / RECORDING_META
         if meta_file.is_file():
-            from lerobot.envs.configs import EnvConfig
-
-            rec = json.loads(meta_file.read_text())
-            env_cls = EnvConfig.get_choice_class(rec["env"])
-            env = env_cls(**{k: v for k, v in rec["env_config"].items() if k in env_cls.__dataclass_fields__})
+            env = env_config_from_recording(json.loads(meta_file.read_text()))
             return " ".join(shlex.quote(a) for a in _env_args(env))
     return "--env.type=<metaworld_3d|aloha_3d> --env.task=<task>"
 

@@ -318,11 +318,16 @@ def load_recording_meta(root: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
-def env_from_recording(meta: dict):
-    """A fresh single env configured exactly as the one that recorded ``meta`` (to regenerate episodes)."""
+def env_config_from_recording(meta: dict) -> EnvConfig:
+    """The env config that recorded ``meta``; fields this version no longer has are dropped."""
     cls = EnvConfig.get_choice_class(meta["env"])
     fields = {k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}
-    return cls(**fields).make_single_env()
+    return cls(**fields)
+
+
+def env_from_recording(meta: dict):
+    """A fresh single env configured exactly as the one that recorded ``meta`` (to regenerate episodes)."""
+    return env_config_from_recording(meta).make_single_env()
 
 
 def main():

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lerobot_flowpolicies.common import keys
-from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode, run_cli
 
 
 @pytest.mark.slow
@@ -68,13 +68,7 @@ def test_lerobot_train_diffusion_and_eval_on_recorded_data(metaworld_dataset, tm
     ])
     ckpt = out / "checkpoints/last/pretrained_model"
     assert (ckpt / "model.safetensors").is_file()
-    eval_dir = tmp_path / "eval"
-    run_cli([
-        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-    ])
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10"], tmp_path / "eval")
 
 
 def test_unknown_task_fails_before_writing(tmp_path):

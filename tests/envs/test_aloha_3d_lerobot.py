@@ -5,7 +5,7 @@ import json
 import pytest
 
 from lerobot_flowpolicies.common import keys
-from tests.conftest import run_cli
+from tests.conftest import eval_one_episode, run_cli
 
 ALOHA_SMALL = ["--env.type=aloha_3d", "--env.task=AlohaTransferCube-v0", "--env.image_height=48",
                "--env.image_width=64", "--env.num_points=128"]
@@ -40,8 +40,5 @@ def test_record_train_act_and_eval_aloha_3d(tmp_path):
              f"--output_dir={out}", "--wandb.enable=false", "--policy.dim_model=64", "--policy.n_heads=2",
              "--policy.dim_feedforward=128", "--policy.chunk_size=8", "--policy.n_action_steps=8",
              f"--policy.input_features={features}"])
-    eval_dir = tmp_path / "eval"
-    run_cli(["lerobot-eval", f"--policy.path={out}/checkpoints/last/pretrained_model", *ALOHA_SMALL,
-             "--env.episode_length=8", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
-             f"--output_dir={eval_dir}"])
-    assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    eval_one_episode(out / "checkpoints/last/pretrained_model", [*ALOHA_SMALL, "--env.episode_length=8"],
+                     tmp_path / "eval")

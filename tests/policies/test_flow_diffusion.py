@@ -525,7 +525,7 @@ def test_cpu_presets_are_valid_config_overrides(name):
 # -- end to end with the real entry points ---------------------------------------------------
 @pytest.mark.slow
 def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
-    from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+    from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode, run_cli
 
     out = tmp_path / "train"
     run_cli([
@@ -541,13 +541,8 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "3dfdp" and sorted(cfg["input_features"]) == [OBS_POINT_CLOUD, OBS_STATE]
 
-    eval_dir = tmp_path / "eval"
-    run_cli([
-        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-        f"--policy.flow_viz_dir={tmp_path / 'viz'}",
-    ], timeout=600)
-    assert list(eval_dir.rglob("eval_info.json"))
+    eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16"], tmp_path / "eval",
+                     f"--policy.flow_viz_dir={tmp_path / 'viz'}")
     assert list((tmp_path / "viz").glob("flow_*.png"))
 
     # reload and compare actions on a real dataset frame, same seed

@@ -404,7 +404,7 @@ def test_cpu_presets_are_valid_configs():
 def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, tmp_path):
     from safetensors.torch import load_file
 
-    from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+    from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode, run_cli
 
     out = tmp_path / "train"
     run_cli([
@@ -419,13 +419,7 @@ def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, 
     assert cfg["type"] == "3dfa"
     assert keys.depth_key("corner2") in cfg["input_features"] and keys.OBS_POINT_CLOUD not in cfg["input_features"]
 
-    eval_dir = tmp_path / "eval"
-    run_cli([
-        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-    ])
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10"], tmp_path / "eval")
 
     # reload: every parameter and buffer comes from the checkpoint (LeRobot loads with strict=False),
     # and two loads give identical actions for the same noise on a real dataset sample

@@ -422,7 +422,7 @@ def test_presets_are_valid_h3dp_configs(name):
 # ---------------------------------------------------------------- end to end
 @pytest.mark.slow
 def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
-    from tests.conftest import METAWORLD_TEST_ENV_ARGS, run_cli
+    from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode, run_cli
 
     out = tmp_path / "train"
     run_cli([
@@ -440,13 +440,7 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
     assert sorted(cfg["input_features"]) == sorted([RGB, DEPTH, OBS_STATE])
     assert cfg["scales"] == [[1, 1], [2, 2], [3, 3], [4, 4]]
 
-    eval_dir = tmp_path / "eval"
-    run_cli([
-        "lerobot-eval", f"--policy.path={ckpt}", *METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-    ], timeout=600)
-    info = json.loads(next(eval_dir.rglob("eval_info.json")).read_text())
-    assert info["overall"]["n_episodes"] == 1
+    eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16"], tmp_path / "eval")
 
     # reload twice and compare actions on a real dataset frame through the saved preprocessor, same seed
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -184,8 +184,8 @@ def test_empty_scene_after_cropping_3dfa():
     policy = FlowMatchActor3DPolicy(fa_t.small_config(scene_bounds_min=[5.0, 5.0, 5.0], scene_bounds_max=[6.0, 6.0, 6.0]),
                                     dataset_stats=fa_t.action_stats(4))
     with pytest.raises(FlowMatchActorInputError, match=re.escape(
-        "no scene token has a valid 3D point in some sample (depth all zero, or every point outside scene_bounds "
-        "[5.0, 5.0, 5.0]..[6.0, 6.0, 6.0])"
+        "['observation.images.front_depth']: expected >= 1 scene token with a valid 3D point per sample, found 0 "
+        "in sample(s) [0, 1] (depth all zero, or every point outside scene_bounds [5.0, 5.0, 5.0]..[6.0, 6.0, 6.0])"
     )):
         policy.forward(fa_t.synthetic_batch(("front",)))
 

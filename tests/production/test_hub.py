@@ -32,7 +32,7 @@ from lerobot_flowpolicies.common.pretrained import (
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import FlowMatchActor3DPolicy
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
-from tests.conftest import run_cli
+from tests.conftest import eval_one_episode, run_cli
 from tests.policies.test_flow_diffusion import obs_step, small_config
 
 # Model sizes from the policies' own end-to-end tests: a training step takes seconds on a CPU.
@@ -132,13 +132,7 @@ def test_push_to_hub_round_trip(policy_type, metaworld_dataset, tmp_path):
     assert torch.isfinite(hub_action).all()
     assert torch.equal(hub_action, _actions(from_ckpt, batch))
 
-    eval_dir = tmp_path / "eval"
-    run_cli([
-        "lerobot-eval", f"--policy.path={pushed}", *card_env_args, "--env.episode_length=16",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-    ], timeout=600)
-    info = json.loads(next(eval_dir.rglob("eval_info.json")).read_text())
-    assert info["overall"]["n_episodes"] == 1
+    eval_one_episode(pushed, [*card_env_args, "--env.episode_length=16"], tmp_path / "eval")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -332,9 +332,12 @@ class FlowMatchActor3DModel(nn.Module):
         if self.config.scene_bounds_min is not None:
             valid = valid & geometry.crop_mask(points, self.config.scene_bounds_min, self.config.scene_bounds_max)
         if not bool(valid.any(dim=1).all()):
+            empty = torch.nonzero(~valid.any(dim=1)).flatten().tolist()
+            depth_keys = [keys.depth_key(cam) for cam in self.cameras]
             raise FlowMatchActorInputError(
-                "no scene token has a valid 3D point in some sample (depth all zero, or every point outside "
-                f"scene_bounds {self.config.scene_bounds_min}..{self.config.scene_bounds_max})"
+                f"{depth_keys}: expected >= 1 scene token with a valid 3D point per sample, found 0 in sample(s) "
+                f"{empty} (depth all zero, or every point outside scene_bounds "
+                f"{self.config.scene_bounds_min}..{self.config.scene_bounds_max})"
             )
         return tokens, points, valid
 
