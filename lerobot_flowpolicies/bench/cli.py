@@ -3,6 +3,7 @@
     flowpolicies-bench run --config_path=configs/protocols/cpu-smoke.json [--field=value ...]
     flowpolicies-bench report [--results_dir=docs/results]
     flowpolicies-bench latency [--policies='[3dfdp_cpu]'] [--devices='[auto]']
+    flowpolicies-bench flow-error --config_path=configs/protocols/cpu.json --policies='[3dfdp_cpu]' [--tasks=...]
     flowpolicies-bench quickstart [--policy=auto] [--task=button-press-v3]
     flowpolicies-bench flags configs/policies/diffusion_cpu.json [--dataset_root=DIR]
     flowpolicies-bench machine
@@ -20,10 +21,10 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_flowpolicies.bench.configs import LatencyConfig, QuickstartConfig, ReportConfig, RunConfig
+from lerobot_flowpolicies.bench.configs import FlowErrorConfig, LatencyConfig, QuickstartConfig, ReportConfig, RunConfig
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
 
-SUBCOMMANDS = ("run", "report", "latency", "quickstart", "flags", "machine")
+SUBCOMMANDS = ("run", "report", "latency", "flow-error", "quickstart", "flags", "machine")
 
 
 def _parse(cls, args: list[str]):
@@ -82,6 +83,17 @@ def cmd_latency(args: list[str]) -> int:
 
     cfg = _parse(LatencyConfig, args)
     run_latency(cfg)
+    return 0
+
+
+def cmd_flow_error(args: list[str]) -> int:
+    from lerobot_flowpolicies.bench.flow_error import run_flow_errors
+    from lerobot_flowpolicies.bench.report import generate
+
+    cfg = _parse(FlowErrorConfig, args)
+    run_flow_errors(cfg, args)
+    if cfg.report:
+        generate(cfg.results_dir, readme=_readme_for(cfg.results_dir))
     return 0
 
 
@@ -161,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import lerobot_flowpolicies  # noqa: F401  (registers our env/policy types for parsing)
 
-    return globals()[f"cmd_{sub}"](rest)
+    return globals()[f"cmd_{sub.replace('-', '_')}"](rest)
 
 
 if __name__ == "__main__":

@@ -79,6 +79,20 @@ class RunConfig:
 
 
 @dataclass
+class FlowErrorConfig(RunConfig):
+    """`flowpolicies-bench flow-error`: 3dfdp flow end-point error of finished runs on held-out episodes.
+
+    Takes the same protocol file and selection as `run` (it finds each run's final checkpoint by run
+    id); the held-out episodes are recorded once per task with seeds disjoint from demos and eval.
+    """
+
+    heldout_episodes: int = 3
+    heldout_seed_start: int = 200
+    # Frames per batch of the flow sampler (memory only; the result does not depend on it).
+    flow_batch_size: int = 32
+
+
+@dataclass
 class ReportConfig:
     """`flowpolicies-bench report`: tables + plots from result JSONs, README sections between markers."""
 

@@ -243,7 +243,7 @@ def run_provenance_lines(rows: list[dict]) -> list[str]:
     lines = []
     for r in sorted(rows, key=lambda r: (r.get("preset", ""), _policy_name(r), r["task"], r["seed"])):
         cmd = (f"flowpolicies-bench run --config_path=configs/protocols/{r.get('preset')}.json "
-               f"--policies='[{_policy_name(r)}]' --tasks='[{r['task']}]' --seeds='[{r['seed']}]'")
+               f"--policies='[{r.get('policy_label') or r['policy']}]' --tasks='[{r['task']}]' --seeds='[{r['seed']}]'")
         if r.get("num_threads"):
             cmd += f" --num_threads={r['num_threads']}"
         machine = machine_label(r["machine"]) if isinstance(r["machine"], dict) else r["machine"]
@@ -267,15 +267,25 @@ def load_flow_errors(results_dir: Path) -> list[dict]:
 
 
 def flow_error_lines(rows: list[dict]) -> list[str]:
+    """A table (policy x task) of flow EPE beside the success table, then how each cell was measured."""
     if not rows:
         return []
-    lines = ["", "3dfdp flow prediction error on held-out episodes (mean end-point error of the per-step "
-             "displacements over valid query points; 'zero flow' predicts no motion):", ""]
-    for r in rows:
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    labels = sorted({_policy_name(r) for r in rows})
+    cell = {(_policy_name(r), r["task"]): r for r in rows}
+    lines = ["", "3dfdp flow prediction error on held-out episodes: mean end-point error (mm) of the predicted "
+             "per-step query-point displacements over valid entries, in brackets the error of predicting no motion:",
+             "", "| policy | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    for label in labels:
+        vals = [cell.get((label, t)) for t in tasks]
+        lines.append(f"| {label} | " + " | ".join(
+            f"{v['flow_epe_mm']:.2f} ({v['zero_flow_epe_mm']:.2f})" if v else "–" for v in vals) + " |")
+    lines.append("")
+    for r in sorted(rows, key=lambda r: (_policy_name(r), r["task"])):
         lines.append(
-            f"- {r['config'].rsplit('/', 1)[-1].removesuffix('.json')} / {r['task']}: {r['flow_epe_mm']:.2f} mm "
-            f"(zero flow {r['zero_flow_epe_mm']:.2f} mm) over {r['frames']} frames of seeds {r['heldout_seeds']}, "
-            f"{str(r.get('created', ''))[:10]}, commit {str(r.get('commit', ''))[:10]}: "
+            f"- {_policy_name(r)} / {r['task']}: {r['frames']} frames of seeds {r['heldout_seeds']}"
+            + (f", checkpoint after {r['train_steps']} steps" if r.get("train_steps") else "")
+            + f", {str(r.get('created', ''))[:10]}, commit {str(r.get('commit', ''))[:10]}: "
             + "; ".join(f"`{c}`" for c in r["commands"]))
     return lines
 

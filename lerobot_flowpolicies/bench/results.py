@@ -24,6 +24,12 @@ REQUIRED: dict[str, list[str]] = {
                 "baseline", "baseline_chunk_ms_median", "speedup", "commit", "machine"],
 }
 
+# Our own kinds beyond the contract (check_results.py ignores them; the report reads them).
+EXTRA_REQUIRED: dict[str, list[str]] = {
+    "flow_error": ["policy", "variant", "config", "env", "task", "preset", "seed", "heldout_seeds",
+                   "flow_epe_mm", "zero_flow_epe_mm", "commit", "machine", "commands"],
+}
+
 
 class ResultSchemaError(ValueError):
     pass
@@ -34,9 +40,10 @@ def validate_row(row: dict, where: str = "result") -> None:
     if not isinstance(row, dict):
         raise ResultSchemaError(f"{where}: expected a JSON object, found {type(row).__name__}")
     kind = row.get("kind")
-    if kind not in REQUIRED:
-        raise ResultSchemaError(f"{where}: 'kind' must be one of {sorted(REQUIRED)}, found {kind!r}")
-    missing = [k for k in REQUIRED[kind] if k not in row]
+    required = {**REQUIRED, **EXTRA_REQUIRED}
+    if kind not in required:
+        raise ResultSchemaError(f"{where}: 'kind' must be one of {sorted(required)}, found {kind!r}")
+    missing = [k for k in required[kind] if k not in row]
     if missing:
         raise ResultSchemaError(f"{where}: {kind} row lacks {', '.join(missing)}")
     if kind == "success":

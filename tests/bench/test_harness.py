@@ -386,13 +386,65 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
 
     from lerobot_flowpolicies.bench.report import flow_error_lines, load_flow_errors
 
-    row = {"kind": "flow_error", "config": "configs/policies/3dfdp_cpu.json", "task": "button-press-v3",
+    row = {"kind": "flow_error", "policy": "3dfdp", "variant": None, "policy_label": "3dfdp_cpu",
+           "config": "configs/policies/3dfdp_cpu.json", "task": "button-press-v3",
            "flow_epe_mm": 2.4456, "zero_flow_epe_mm": 2.854, "frames": 181, "heldout_seeds": [200, 201],
-           "created": "2026-12-13T18:00:00+00:00", "commit": "abcdef1234567", "commands": ["flowpolicies-record x"]}
+           "train_steps": 562, "created": "2026-12-13T18:00:00+00:00", "commit": "abcdef1234567",
+           "commands": ["flowpolicies-record x"]}
     (tmp_path / "flow").mkdir()
     (tmp_path / "flow" / "f.json").write_text(json.dumps(row))
+    (tmp_path / "flow" / "g.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 1.0}))
     (tmp_path / "other.json").write_text(json.dumps({"kind": "data_stack"}))
     rows = load_flow_errors(tmp_path)
-    assert len(rows) == 1
-    line = flow_error_lines(rows)[-1]
-    assert "3dfdp_cpu / button-press-v3: 2.45 mm (zero flow 2.85 mm)" in line and "`flowpolicies-record x`" in line
+    assert len(rows) == 2
+    lines = flow_error_lines(rows)
+    assert "| policy | button-press-v3 | drawer-open-v3 |" in lines
+    assert "| 3dfdp_cpu | 2.45 (2.85) | 1.00 (2.85) |" in lines
+    assert any(line.startswith("- 3dfdp_cpu / button-press-v3: 181 frames of seeds [200, 201], checkpoint after "
+                               "562 steps") and "`flowpolicies-record x`" in line for line in lines)
+
+
+@pytest.mark.slow
+def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
+    """`flowpolicies-bench run` a 2-step 3dfdp, then `flow-error`: held-out episodes recorded with fresh
+    seeds, the zero-motion baseline equal to the held-out labels' own mean displacement norm."""
+    import json
+
+    import numpy as np
+    import pandas as pd
+
+    results, work = tmp_path / "results", tmp_path / "work"
+    common = [
+        "--config_path=configs/protocols/cpu-smoke.json", "--policies=[3dfdp_cpu]", "--n_demos=1",
+        '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
+        '--record_args=["--flow_num_queries=16"]', '--train_args=["--policy.num_query_points=16"]',
+        f"--results_dir={results}", f"--work_dir={work}", "--num_threads=1",
+    ]
+    bench = [str(BIN / "flowpolicies-bench")]
+    missing = subprocess.run([*bench, "flow-error", *common], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    assert missing.returncode != 0
+    assert "no finished training" in missing.stderr and "train it first with `flowpolicies-bench run" in missing.stderr
+
+    run = [*bench, "run", *common, "--train_steps=2", "--batch_size=2", "--save_freq=0", "--n_eval_episodes=1",
+           "--curve_eval_episodes=0"]
+    proc = subprocess.run(run, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    proc = subprocess.run([*bench, "flow-error", *common, "--heldout_episodes=1", "--heldout_seed_start=300"],
+                          capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    (path,) = (results / "flow").glob("flow_error__*.json")
+    row = json.loads(path.read_text())
+    assert row["kind"] == "flow_error" and row["policy_label"] == "3dfdp_cpu"
+    assert len(row["heldout_seeds"]) == 1 and row["heldout_seeds"][0] >= 300  # the expert may reject a seed
+    assert row["train_steps"] == 2 and row["trained_by"].endswith(".json")
+    assert any("flowpolicies-record" in c and "--seed_start=300" in c for c in row["commands"])
+    assert np.isfinite(row["flow_epe_mm"]) and row["flow_epe_mm"] > 0
+
+    (heldout,) = [p for p in (work / "datasets").iterdir() if p.is_dir() and "_n1_s300" in p.name]
+    frames = pd.concat(pd.read_parquet(f) for f in sorted((heldout / "data").glob("**/*.parquet")))
+    disp = np.stack([np.stack(list(map(np.stack, d))) for d in frames["observation.scene_flow.displacements"]])
+    valid = np.stack([np.stack(list(v)) for v in frames["observation.scene_flow.valid"]]).astype(float)
+    zero_mm = 1000 * (np.linalg.norm(disp, axis=-1) * valid).sum() / valid.sum()
+    assert row["zero_flow_epe_mm"] == pytest.approx(zero_mm, rel=1e-4)
+    assert row["frames"] == len(frames)
+    assert "| 3dfdp_cpu |" in (results / "README.md").read_text()
