@@ -282,11 +282,13 @@ def flow_error_lines(rows: list[dict]) -> list[str]:
             f"{v['flow_epe_mm']:.2f} ({v['zero_flow_epe_mm']:.2f})" if v else "–" for v in vals) + " |")
     lines.append("")
     for r in sorted(rows, key=lambda r: (_policy_name(r), r["task"])):
+        # the harness command records the held-out episodes itself; the JSON keeps every command
+        shown = [c for c in r["commands"] if c.startswith("flowpolicies-bench")] or r["commands"]
         lines.append(
             f"- {_policy_name(r)} / {r['task']}: {r['frames']} frames of seeds {r['heldout_seeds']}"
             + (f", checkpoint after {r['train_steps']} steps" if r.get("train_steps") else "")
             + f", {str(r.get('created', ''))[:10]}, commit {str(r.get('commit', ''))[:10]}: "
-            + "; ".join(f"`{c}`" for c in r["commands"]))
+            + "; ".join(f"`{c}`" for c in shown))
     return lines
 
 

@@ -390,7 +390,7 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
            "config": "configs/policies/3dfdp_cpu.json", "task": "button-press-v3",
            "flow_epe_mm": 2.4456, "zero_flow_epe_mm": 2.854, "frames": 181, "heldout_seeds": [200, 201],
            "train_steps": 562, "created": "2026-12-13T18:00:00+00:00", "commit": "abcdef1234567",
-           "commands": ["flowpolicies-record x"]}
+           "commands": ["/venv/bin/flowpolicies-record x", "flowpolicies-bench flow-error y"]}
     (tmp_path / "flow").mkdir()
     (tmp_path / "flow" / "f.json").write_text(json.dumps(row))
     (tmp_path / "flow" / "g.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 1.0}))
@@ -401,7 +401,7 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
     assert "| policy | button-press-v3 | drawer-open-v3 |" in lines
     assert "| 3dfdp_cpu | 2.45 (2.85) | 1.00 (2.85) |" in lines
     assert any(line.startswith("- 3dfdp_cpu / button-press-v3: 181 frames of seeds [200, 201], checkpoint after "
-                               "562 steps") and "`flowpolicies-record x`" in line for line in lines)
+                               "562 steps") and line.endswith(": `flowpolicies-bench flow-error y`") for line in lines)
 
 
 @pytest.mark.slow
