@@ -135,8 +135,25 @@ class Measured:
     train_batch_size: int | None
 
 
-def measure_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, batch_sizes: list[int],
-                   cfg: LatencyConfig) -> list[Measured]:
+@dataclass
+class Prepared:
+    """One policy ready to time: model, processors and its preprocessed observations per batch size."""
+
+    preset: PolicyPreset
+    pcfg: object
+    policy: object
+    pre: object
+    post: object
+    meta: object
+    processed: dict[int, list[dict]]
+    preprocess_ms: dict[int, list[float]]
+    n_action_steps: int | None
+    params: int
+    trainable_params: int
+
+
+def prepare_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, batch_sizes: list[int],
+                   cfg: LatencyConfig) -> Prepared:
     import torch
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -145,48 +162,66 @@ def measure_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, 
     policy = make_policy(pcfg, ds_meta=meta)
     policy.eval()
     pre, post = make_pre_post_processors(policy_cfg=pcfg, dataset_stats=meta.stats)
-    params = sum(p.numel() for p in policy.parameters())
-    trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    n_action_steps = getattr(pcfg, "n_action_steps", None)
-    out = []
+    processed, pre_ms = {}, {}
     for b in batch_sizes:
-        pre_ms, processed = [], []
+        processed[b], pre_ms[b] = [], []
         for f in frames:
             raw = _slice(f, b)
             _sync(device)
             t0 = time.perf_counter()
-            processed.append(pre(raw))
+            processed[b].append(pre(raw))
             _sync(device)
-            pre_ms.append(1e3 * (time.perf_counter() - t0))
-        chunk_ms = []
+            pre_ms[b].append(1e3 * (time.perf_counter() - t0))
+    return Prepared(preset, pcfg, policy, pre, post, meta, processed, pre_ms, getattr(pcfg, "n_action_steps", None),
+                    sum(p.numel() for p in policy.parameters()),
+                    sum(p.numel() for p in policy.parameters() if p.requires_grad))
+
+
+def _time_calls(p: Prepared, b: int, start: int, calls: int, device: str, reset: bool) -> float:
+    """Milliseconds of ``calls`` select_action calls (after a reset when ``reset``: a full chunk)."""
+    obs = p.processed[b]
+    if reset:
+        p.policy.reset()
+    _sync(device)
+    t0 = time.perf_counter()
+    for i in range(calls):
+        action = p.policy.select_action(dict(obs[(start + i) % len(obs)]))
+    _sync(device)
+    ms = 1e3 * (time.perf_counter() - t0)
+    p.post(action)  # the postprocessor must accept what the policy returns
+    return ms
+
+
+def measure_policies(prepared: list[Prepared], device: str, batch_sizes: list[int], cfg: LatencyConfig) -> list[Measured]:
+    """Time every policy round-robin: iteration i measures each policy once, in a rotating order.
+
+    Why: on a shared machine the load drifts over minutes; timing the policies one after another
+    lets that drift land on some policies only and skews their ratios, interleaving spreads it evenly.
+    """
+    import torch
+
+    out = []
+    for b in batch_sizes:
+        chunk_ms = {id(p): [] for p in prepared}
+        select_ms = {id(p): [] for p in prepared}
         with torch.inference_mode():
             for i in range(cfg.warmup + cfg.iters):
-                policy.reset()
-                obs = processed[i % len(processed)]
-                _sync(device)
-                t0 = time.perf_counter()
-                action = policy.select_action(dict(obs))
-                _sync(device)
-                if i >= cfg.warmup:
-                    chunk_ms.append(1e3 * (time.perf_counter() - t0))
-            post(action)  # the postprocessor must accept what the policy returns
-            policy.reset()
-            calls = max(1, (n_action_steps or 1)) * max(2, cfg.iters // 5)
-            _sync(device)
-            t0 = time.perf_counter()
-            for i in range(calls):
-                policy.select_action(dict(processed[i % len(processed)]))
-            _sync(device)
-            select_ms = 1e3 * (time.perf_counter() - t0) / calls
-        out.append(Measured(preset.label, preset, device, b, chunk_ms, select_ms, pre_ms[1:] or pre_ms,
-                            n_action_steps, params, trainable, None, None))
-    if cfg.train_iters > 0 and cfg.train_batch_size > 0:
-        sps = train_throughput(policy, pcfg, pre, meta, device, cfg)
-        for m in out:
-            m.train_samples_per_s, m.train_batch_size = sps, cfg.train_batch_size
-    del policy
-    if device.startswith("cuda"):
-        torch.cuda.empty_cache()
+                order = prepared[i % len(prepared):] + prepared[: i % len(prepared)]
+                for p in order:
+                    ms = _time_calls(p, b, i, 1, device, reset=True)
+                    if i >= cfg.warmup:
+                        chunk_ms[id(p)].append(ms)
+            for r in range(max(2, cfg.iters // 5)):  # steady state: whole chunks, no reset in between
+                for p in prepared:
+                    if r == 0:
+                        p.policy.reset()
+                    calls = max(1, p.n_action_steps or 1)
+                    select_ms[id(p)].append(_time_calls(p, b, r * calls, calls, device, reset=False) / calls)
+        for p in prepared:
+            p.policy.reset()
+            out.append(Measured(p.preset.label, p.preset, device, b, chunk_ms[id(p)], statistics.fmean(select_ms[id(p)]),
+                                p.preprocess_ms[b][1:] or p.preprocess_ms[b], p.n_action_steps, p.params,
+                                p.trainable_params, None, None))
     return out
 
 
@@ -290,9 +325,22 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
 
     measured: list[Measured] = []
     for device in resolve_devices(cfg.devices):
+        prepared = []
         for spec, preset in presets.items():
-            print(f"latency: {preset.label} on {device} ...", flush=True)
-            measured += measure_policy(preset, metas[spec], frames, device, cfg.batch_sizes, cfg)
+            print(f"latency: building {preset.label} on {device} ...", flush=True)
+            prepared.append(prepare_policy(preset, metas[spec], frames, device, cfg.batch_sizes, cfg))
+        print(f"latency: timing {len(prepared)} policies round-robin on {device} ...", flush=True)
+        timed = measure_policies(prepared, device, cfg.batch_sizes, cfg)
+        if cfg.train_iters > 0 and cfg.train_batch_size > 0:
+            for p in prepared:
+                sps = train_throughput(p.policy, p.pcfg, p.pre, p.meta, device, cfg)
+                for m in timed:
+                    if m.preset is p.preset:
+                        m.train_samples_per_s, m.train_batch_size = sps, cfg.train_batch_size
+        measured += timed
+        del prepared
+        if device.startswith("cuda"):
+            torch.cuda.empty_cache()
 
     ref = {(m.device, m.batch_size): m for m in measured if m.preset.spec == cfg.reference}
     commit, machine, versions = git_commit(), machine_info(), package_versions()

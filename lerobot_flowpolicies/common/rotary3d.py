@@ -26,7 +26,11 @@ from torch import Tensor, nn
 
 
 class RotaryPositionEncoding3D(nn.Module):
-    """xyz (B, N, 3) -> (cos, sin), each (B, N, d_model), laid out per head (see module docstring)."""
+    """xyz (B, N, 3) -> code (cos, signed sin), each (B, N, d_model), laid out per head (module docstring).
+
+    The sin half carries the rotate-half sign of each channel already, so applying a code is one
+    gather and two multiplies (`rotate`), the hot path of every attention layer.
+    """
 
     def __init__(self, d_model: int, num_heads: int, base: float = 10000.0):
         super().__init__()
@@ -49,13 +53,11 @@ class RotaryPositionEncoding3D(nn.Module):
         self.register_buffer("pair_axis", axis, persistent=False)
         self.register_buffer("pair_freq", freq, persistent=False)
         self.register_buffer("pair_first", first, persistent=False)
-        # partner channel and sign for the rotate-half trick; unpaired channels map to themselves (sin = 0)
+        # partner channel for the rotate-half trick (its sign lives in the code's sin); unpaired
+        # channels map to themselves with sin = 0
         partner = torch.arange(d_model)
-        sign = torch.zeros(d_model)
         partner[first], partner[first + 1] = first + 1, first
-        sign[first], sign[first + 1] = -1.0, 1.0
         self.register_buffer("partner", partner, persistent=False)
-        self.register_buffer("sign", sign, persistent=False)
 
     @torch.no_grad()
     def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
@@ -67,13 +69,13 @@ class RotaryPositionEncoding3D(nn.Module):
         sin = torch.zeros(shape, device=xyz.device)
         c, s = torch.cos(angle), torch.sin(angle)
         cos[..., self.pair_first], cos[..., self.pair_first + 1] = c, c
-        sin[..., self.pair_first], sin[..., self.pair_first + 1] = s, s
+        sin[..., self.pair_first], sin[..., self.pair_first + 1] = -s, s
         return cos, sin
 
     def rotate(self, x: Tensor, code: tuple[Tensor, Tensor]) -> Tensor:
         """Apply the rotation to channels of x (B, N, d_model)."""
-        cos, sin = code
-        return x * cos.to(x.dtype) + x[..., self.partner] * self.sign.to(x.dtype) * sin.to(x.dtype)
+        cos, signed_sin = code
+        return x * cos.to(x.dtype) + x.index_select(-1, self.partner) * signed_sin.to(x.dtype)
 
 
 class AdaLN(nn.Module):
@@ -113,15 +115,18 @@ class RotaryMultiheadAttention(nn.Module):
         key_padding_mask: Tensor | None = None,
         return_scores: bool = False,
     ):
-        """key_padding_mask (B, S) is True where a key must be ignored (LeRobot/PyTorch convention)."""
-        q, k, v = self.q_proj(query), self.k_proj(key), self.v_proj(value)
-        if rotary is not None and query_code is not None and key_code is not None:
-            q, k = rotary.rotate(q, query_code), rotary.rotate(k, key_code)
+        """key_padding_mask (B, S) is True where a key must be ignored (LeRobot/PyTorch convention).
+
+        ``key`` may instead be the ``(k, v)`` pair :meth:`project_keys` returned (``value`` is then ignored).
+        """
+        rotate = rotary is not None and query_code is not None and key_code is not None
+        q = self.q_proj(query)
+        if rotate:
+            q = rotary.rotate(q, query_code)
         b, n_q, d = q.shape
         h = self.num_heads
         q = q.view(b, n_q, h, d // h).transpose(1, 2)
-        k = k.view(b, k.shape[1], h, d // h).transpose(1, 2)
-        v = v.view(b, v.shape[1], h, d // h).transpose(1, 2)
+        k, v = key if isinstance(key, tuple) else self.project_keys(key, value, rotary if rotate else None, key_code)
         mask = None
         if key_padding_mask is not None:
             mask = (~key_padding_mask)[:, None, None, :]
@@ -129,6 +134,17 @@ class RotaryMultiheadAttention(nn.Module):
             return torch.einsum("bhqd,bhkd->bhqk", q, k) / math.sqrt(d // h)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.out_proj(out.transpose(1, 2).reshape(b, n_q, d))
+
+
+    def project_keys(self, key: Tensor, value: Tensor, rotary: RotaryPositionEncoding3D | None = None,
+                     key_code: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """Rotated keys and values in head layout (B, heads, S, head_dim): reusable while the context is fixed."""
+        k, v = self.k_proj(key), self.v_proj(value)
+        if rotary is not None and key_code is not None:
+            k = rotary.rotate(k, key_code)
+        b, s, d = k.shape
+        h = self.num_heads
+        return k.view(b, s, h, d // h).transpose(1, 2), v.view(b, s, h, d // h).transpose(1, 2)
 
 
 class RotaryAttentionLayer(nn.Module):
@@ -149,6 +165,7 @@ class RotaryAttentionLayer(nn.Module):
         self.ffn_adaln = AdaLN(d_model) if use_adaln else None
 
     def forward(self, x, context, rotary, x_code, context_code, context_padding_mask=None, cond=None):
+        """``context`` may be this layer's precomputed ``(k, v)`` (cross-attention only)."""
         q = x if self.attn_adaln is None or cond is None else self.attn_adaln(x, cond)
         if self.is_self:
             kv, context_code = q, x_code
@@ -173,8 +190,22 @@ class RotaryTransformer(nn.Module):
             for _ in range(num_layers)
         )
 
-    def forward(self, x, rotary, x_code, context=None, context_code=None, padding_mask=None, cond=None):
+    def precompute_context(self, context: Tensor, rotary: RotaryPositionEncoding3D,
+                           context_code: tuple[Tensor, Tensor]) -> list[tuple[Tensor, Tensor]]:
+        """Every cross-attention layer's keys/values of a fixed context, for ``forward(context_kv=...)``.
+
+        Why: the scene does not change across the denoising steps of one chunk, so its key/value
+        projections (most of a cross-attention layer's work when the scene has many tokens) need
+        computing once per chunk instead of once per step.
+        """
+        if self.is_self:
+            raise ValueError("precompute_context is for cross-attention stacks (is_self=False)")
+        return [layer.attn.project_keys(context, context, rotary, context_code) for layer in self.layers]
+
+    def forward(self, x, rotary, x_code, context=None, context_code=None, padding_mask=None, cond=None,
+                context_kv: list[tuple[Tensor, Tensor]] | None = None):
         """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self)."""
-        for layer in self.layers:
-            x = layer(x, context, rotary, x_code, context_code, padding_mask, cond)
+        for i, layer in enumerate(self.layers):
+            x = layer(x, context if context_kv is None else context_kv[i], rotary, x_code, context_code,
+                      padding_mask, cond)
         return x

@@ -321,6 +321,27 @@ def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     assert cfg["type"] == "3dfa" and keys.OBS_STATE not in cfg["input_features"]
 
 
+def test_cached_scene_keys_give_the_same_actions_as_recomputing_them_every_step():
+    cams = ("front", "wrist")
+    policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
+        keys.ACTION: {"min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
+                      "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2)}})
+    batch = synthetic_batch(cams, ee_dim=16, action_dim=16)
+    for p in policy.model.cross_attn.parameters():  # AdaLN starts at zero: make every projection matter
+        torch.nn.init.normal_(p, std=0.2)
+    policy.eval()
+    noise = torch.randn(2, 4, 2, 9)
+    policy.config.cache_scene_keys = True
+    cached = policy.predict_action_chunk(batch, noise=noise)
+    policy.config.cache_scene_keys = False
+    recomputed = policy.predict_action_chunk(batch, noise=noise)
+    assert torch.allclose(cached, recomputed, atol=1e-5, rtol=0)
+    # and the cache really is the context's keys: a different scene changes the actions
+    other = {**batch, "observation.images.front": batch["observation.images.front"].flip(-1)}
+    policy.config.cache_scene_keys = True
+    assert not torch.allclose(policy.predict_action_chunk(other, noise=noise), cached, atol=1e-4)
+
+
 def test_preprocessor_batches_a_single_observation_and_converts_depth_to_metres():
     from lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor import make_3dfa_pre_post_processors
 

@@ -144,6 +144,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     noise_model: str = "rectified_flow"  # or "ddpm" (ablation)
     num_inference_steps: int | None = None  # None: 5 for rectified_flow, num_train_timesteps for ddpm
     num_train_timesteps: int = 100  # ddpm only
+    # Inference: project the scene's cross-attention keys/values once per chunk, not once per
+    # denoising step (same result up to float rounding; false recomputes them every step).
+    cache_scene_keys: bool = True
     logit_normal_std: float = 1.5
     position_loss_weight: float = 30.0
     rotation_loss_weight: float = 10.0

@@ -403,7 +403,8 @@ class FlowMatchActor3DModel(nn.Module):
         feats, xyz = feats.flatten(1, 2), xyz.flatten(1, 2)
         cond = self.time_mlp(sinusoidal_embedding(time_value, self.dim)) + obs["proprio"]
         code = self.rotary(xyz)
-        feats = self.cross_attn(feats, self.rotary, code, obs["tokens"], obs["code"], obs["pad"], cond)
+        feats = self.cross_attn(feats, self.rotary, code, obs["tokens"], obs["code"], obs["pad"], cond,
+                                context_kv=obs.get("scene_kv"))
         n_traj = feats.shape[1]
         seq = torch.cat([feats, obs["sampled_tokens"]], dim=1)
         seq_code = tuple(torch.cat([a, s], dim=1) for a, s in zip(code, obs["sampled_code"], strict=True))
@@ -472,6 +473,8 @@ class FlowMatchActor3DModel(nn.Module):
         """-> actions (B, horizon, action_dim) in the dataset's action space."""
         self._check_normalizer()
         obs = self.encode_observation(batch)
+        if self.config.cache_scene_keys:  # the scene is fixed over the denoising steps of a chunk
+            obs["scene_kv"] = self.cross_attn.precompute_context(obs["tokens"], self.rotary, obs["code"])
         b = obs["tokens"].shape[0]
         shape = (b, self.config.horizon, self.num_arms, self.traj_dim)
         z = torch.randn(shape, device=obs["tokens"].device) if noise is None else noise.to(obs["tokens"].device).view(shape)
