@@ -101,8 +101,8 @@ def speed_table(rows: list[dict]) -> str:
     if not rows:
         return "_No latency results yet._\n"
     out = ["| policy | device | batch | chunk ms (median) | chunk ms (p90) | select_action ms (steady) | "
-           "vs baseline | speedup | trainable params (M) | train samples/s (batch) | machine |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "vs baseline | speedup | speedup vs other baselines | trainable params (M) | train samples/s (batch) | machine |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (machine_label(r["machine"]) if isinstance(r["machine"], dict) else str(r["machine"]),
                                          r["device"], r["batch_size"], _policy_name(r))):
         params = r.get("trainable_params", r.get("params"))
@@ -110,14 +110,18 @@ def speed_table(rows: list[dict]) -> str:
         machine = machine_label(r["machine"]) if isinstance(r["machine"], dict) else r["machine"]
         params_s = f"{params / 1e6:.2f}" if params is not None else "–"
         tput_s = f"{tput:.1f} ({r.get('train_batch_size')})" if tput else "–"
+        others = ", ".join(f"{name} {float(o['ratio_to_this']):.2f}x" for name, o in sorted((r.get("baselines") or {}).items())
+                           if name != r["baseline"]) or "–"
         out.append(
             f"| {_policy_name(r)} | {r['device']} | {r['batch_size']} | {_ms(r['chunk_ms_median'])} | "
             f"{_ms(r['chunk_ms_p90'])} | {_ms(r.get('select_action_ms_mean'))} | {r['baseline']} "
-            f"({_ms(r['baseline_chunk_ms_median'])} ms) | {float(r['speedup']):.2f}x | "
+            f"({_ms(r['baseline_chunk_ms_median'])} ms) | {float(r['speedup']):.2f}x | {others} | "
             f"{params_s} | {tput_s} | {machine} |")
     out.append("")
     out.append("`speedup` = the baseline's median chunk latency / this policy's, measured in the same process on "
-               "the same observations (ratios are meaningful on a shared machine; absolute times are not).")
+               "the same observations, the policies timed round-robin (ratios are meaningful on a shared machine; "
+               "absolute times are not). `speedup vs other baselines` gives the same ratio for every other baseline "
+               "of the run.")
     out.append("")
     out.extend(provenance_lines(rows))
     return "\n".join(out) + "\n"

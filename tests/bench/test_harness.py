@@ -294,7 +294,9 @@ def _hand_made_results(root: Path) -> None:
                 write_result(success_row(policy=policy.split("_")[0], policy_label=policy, task=task, seed=seed,
                                          success_rate=r, curve=curve),
                              root / f"cpu__{policy}__{task}__seed{seed}.json")
-    write_result(latency_row(), root / "latency" / "a.json")
+    write_result(latency_row(baselines={"diffusion_cpu": {"chunk_ms_median": 100.0, "ratio_to_this": 2.0},
+                                        "diffusion_paper": {"chunk_ms_median": 900.0, "ratio_to_this": 18.0}}),
+                 root / "latency" / "a.json")
     write_result(latency_row(policy="diffusion", policy_label="diffusion_cpu", chunk_ms_median=100.0,
                              chunk_ms_p90=120.0, speedup=1.0), root / "latency" / "b.json")
 
@@ -312,7 +314,9 @@ def test_tables_plots_and_readme_sections_from_hand_made_jsons(tmp_path):
     assert "| policy | drawer-open-v3 | reach-v3 | mean |" in table
     assert "| 3dfdp_cpu | 60.0 ± 14.1 | 95.0 ± 7.1 | 77.5 |" in table
     assert "| diffusion_cpu | 20.0 ± 0.0 | 50.0 ± 14.1 | 35.0 |" in table
-    assert "| 3dfdp_cpu | cpu | 1 | 50.0 | 60.0 | 7.0 | diffusion_cpu (100.0 ms) | 2.00x | 2.50 | 40.0 (32) |" in table
+    assert ("| 3dfdp_cpu | cpu | 1 | 50.0 | 60.0 | 7.0 | diffusion_cpu (100.0 ms) | 2.00x | diffusion_paper 18.00x | "
+            "2.50 | 40.0 (32) |") in table
+    assert "| diffusion_cpu | cpu | 1 | 100.0 | 120.0 | 7.0 | diffusion_cpu (100.0 ms) | 1.00x | – |" in table
     for name in ("success_cpu_metaworld_3d.png", "curve_cpu_metaworld_3d.png", "latency_cpu.png"):
         assert (results / "plots" / name).stat().st_size > 1000
     text = readme.read_text()
