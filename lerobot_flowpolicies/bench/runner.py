@@ -86,6 +86,7 @@ class TrainOutcome:
     metrics: dict = field(default_factory=dict)
     checkpoints: list[tuple[int, Path]] = field(default_factory=list)
     budget: dict = field(default_factory=dict)
+    resumed_from: int | None = None  # the checkpoint step an interrupted training continued from
 
 
 def expand_tasks(env: str, tasks: list[str]) -> list[str]:
@@ -393,6 +394,24 @@ class Bench:
         shutil.rmtree(out, ignore_errors=True)
         return cal
 
+    def resumable(self, run: RunSpec, ds: Dataset, run_dir: Path) -> tuple[dict, int, Path] | None:
+        """(plan, step, checkpoint) when an interrupted training of exactly this run left a checkpoint.
+
+        The plan (written before lerobot-train starts) holds the resolved steps and the command; a
+        resume is only taken when the command this configuration builds now is the same, so a changed
+        preset or protocol starts over instead of continuing someone else's run.
+        """
+        plan = _read_json(run_dir / "train_plan.json")
+        if plan is None or self.cfg.dry_run:
+            return None
+        train_dir = run_dir / "train"
+        expected = self.train_command(run, ds, train_dir, plan["steps"], plan["save_freq"], plan["log_freq"])
+        ckpts = list_checkpoints(train_dir)
+        if plan.get("command") != shlex.join(expected) or not ckpts:
+            return None
+        step, model = ckpts[-1]
+        return plan, step, model
+
     def train(self, run: RunSpec, ds: Dataset, run_dir: Path) -> TrainOutcome:
         done = _read_json(run_dir / "train_done.json")
         train_dir = run_dir / "train"
@@ -401,38 +420,65 @@ class Bench:
             final = Path(done["checkpoint"])
             if final.exists():
                 return TrainOutcome(final, done["steps"], done["wall_s"], done["commands"], done.get("stopped_early", False),
-                                    done.get("calibration"), done.get("metrics", {}), ckpts, done.get("budget", {}))
-        _move_aside(train_dir)
-        steps = self.step_budget(run, ds)
-        budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs, "wall_s": self.cfg.train_wall_s}
-        commands: list[str] = []
-        calibration = None
-        deadline = None
-        save_freq = int(self.cfg.save_freq)
-        if self.cfg.train_wall_s:
-            calibration = self.calibrate(run, ds, run_dir)
-            commands.append(calibration["command"])
-            usable = max(0.0, self.cfg.train_wall_s - calibration["startup_s"])
-            wall_steps = max(1, int(usable * calibration["steps_per_s"]))
-            steps = min(steps, wall_steps) if steps else wall_steps
-            deadline = self.cfg.train_wall_s * self.cfg.wall_tolerance
-            if save_freq <= 0:
-                save_freq = max(1, steps // 5)  # a fallback checkpoint for the hard stop
-        if not steps:
-            raise BenchError("no training budget: set train_steps, train_epochs or train_wall_s")
-        budget["resolved_steps"] = steps
-        log_freq = max(1, min(int(self.cfg.log_freq), steps))
-        cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
-        commands.append(shlex.join(cmd))
+                                    done.get("calibration"), done.get("metrics", {}), ckpts, done.get("budget", {}),
+                                    done.get("resumed_from_step"))
+        resume = self.resumable(run, ds, run_dir)
+        if resume is not None:
+            # An interrupted run (session end, crash, Ctrl-C): continue from its newest checkpoint with
+            # LeRobot's own --resume (exact: see common/lerobot_patches.py), keeping its plan and budget.
+            plan, resumed_from, model = resume
+            steps, calibration, budget = plan["steps"], plan["calibration"], plan["budget"]
+            cmd = [executable("lerobot-train"), f"--config_path={model / 'train_config.json'}", "--resume=true"]
+            commands = [*plan["commands"], shlex.join(cmd)]
+            spent = float(plan.get("wall_s_spent", 0.0))
+            print(f"{run.run_id(self.cfg.name)}: resuming from step {resumed_from} of {steps} ({model})")
+        else:
+            _move_aside(train_dir)
+            resumed_from, spent = None, 0.0
+            steps = self.step_budget(run, ds)
+            budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs, "wall_s": self.cfg.train_wall_s}
+            commands: list[str] = []
+            calibration = None
+            save_freq = int(self.cfg.save_freq)
+            if self.cfg.train_wall_s:
+                calibration = self.calibrate(run, ds, run_dir)
+                commands.append(calibration["command"])
+                usable = max(0.0, self.cfg.train_wall_s - calibration["startup_s"])
+                wall_steps = max(1, int(usable * calibration["steps_per_s"]))
+                steps = min(steps, wall_steps) if steps else wall_steps
+                if save_freq <= 0:
+                    save_freq = max(1, steps // 5)  # checkpoints for the hard stop and for resuming
+            if not steps:
+                raise BenchError("no training budget: set train_steps, train_epochs or train_wall_s")
+            budget["resolved_steps"] = steps
+            log_freq = max(1, min(int(self.cfg.log_freq), steps))
+            cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
+            commands.append(shlex.join(cmd))
+            plan = {"steps": steps, "save_freq": save_freq, "log_freq": log_freq, "command": shlex.join(cmd),
+                    "calibration": calibration, "budget": budget, "commands": commands}
+        # the watchdog's budget counts the wall time earlier attempts already used
+        deadline = self.cfg.train_wall_s * self.cfg.wall_tolerance - spent if self.cfg.train_wall_s else None
+        if deadline is not None:
+            deadline = max(deadline, 60.0)
+        plan["wall_s_spent"] = spent
+        if not self.cfg.dry_run:
+            _write_json(run_dir / "train_plan.json", plan)
         last_metrics: dict = {}
+        last_saved = [0.0]
 
         def on_line(line: str, t: float):
             if " step:" in f" {line}" and "loss:" in line:
                 last_metrics.clear()
                 last_metrics.update(parse_train_metrics(line[line.find("step:"):]))
+            if t - last_saved[0] > 30:  # so a resume after a kill knows how much budget is left
+                last_saved[0] = t
+                _write_json(run_dir / "train_plan.json", {**plan, "wall_s_spent": spent + t})
 
-        res = self._run(cmd, run_dir / "train.log", f"train {run.preset.label} {run.task} s{run.seed}", b"Training",
-                        on_line=on_line, deadline_s=deadline)
+        if resumed_from is not None and resumed_from >= steps:  # killed after its last checkpoint was written
+            res = CommandResult(0, 0.0, False, run_dir / "train.log")
+        else:
+            res = self._run(cmd, run_dir / "train.log", f"train {run.preset.label} {run.task} s{run.seed}",
+                            b"Training", on_line=on_line, deadline_s=deadline)
         if self.cfg.dry_run:
             return TrainOutcome(train_dir / "checkpoints" / "last" / "pretrained_model", steps, 0.0, commands,
                                 budget=budget)
@@ -443,10 +489,13 @@ class Bench:
             raise self._fail(f"lerobot-train of {run.run_id(self.cfg.name)} left no checkpoint", res)
         final_step, final = ckpts[-1]
         stopped = res.interrupted or final_step < steps
-        outcome = TrainOutcome(final, final_step, res.wall_s, commands, stopped, calibration, dict(last_metrics), ckpts, budget)
+        wall = spent + res.wall_s
+        outcome = TrainOutcome(final, final_step, wall, commands, stopped, calibration, dict(last_metrics), ckpts, budget,
+                               resumed_from)
         _write_json(run_dir / "train_done.json", {
-            "checkpoint": str(final), "steps": final_step, "wall_s": res.wall_s, "commands": commands,
+            "checkpoint": str(final), "steps": final_step, "wall_s": wall, "commands": commands,
             "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics, "budget": budget,
+            "resumed_from_step": resumed_from,
         })
         return outcome
 
@@ -559,6 +608,7 @@ class Bench:
             "train_wall_s": round(outcome.wall_s, 2),
             "train_budget": outcome.budget,
             "stopped_early": outcome.stopped_early,
+            "resumed_from_step": outcome.resumed_from,
             "calibration": outcome.calibration,
             "batch_size": self.batch_size_for(run),
             "train_metrics": outcome.metrics,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -361,7 +362,7 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     results, work = tmp_path / "results", tmp_path / "work"
     args = [
         str(BIN / "flowpolicies-bench"), "run", "--config_path=configs/protocols/cpu-smoke.json",
-        "--n_demos=1", "--train_steps=4", "--batch_size=4", "--log_freq=2", "--save_freq=0",
+        "--n_demos=1", "--train_steps=4", "--batch_size=4", "--log_freq=2", "--save_freq=2",
         "--n_eval_episodes=1", "--curve_eval_episodes=0",
         '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
         '--record_args=["--flow_num_queries=16"]',
@@ -382,6 +383,27 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     # resume: a second invocation skips the finished run without starting any CLI
     proc2 = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert proc2.returncode == 0 and re.search(r"done, skipping", proc2.stdout), proc2.stdout[-2000:]
+
+    # a training killed after its step-2 checkpoint continues from there with lerobot-train --resume
+    run_dir = work / "runs" / row["run_id"]
+    ckpts = run_dir / "train" / "checkpoints"
+    step2_weights = (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes()
+    shutil.rmtree(ckpts / "000004")
+    (ckpts / "last").unlink()
+    (ckpts / "last").symlink_to("000002")
+    for path in (run_dir / "train_done.json", results / f"{row['run_id']}.json"):
+        path.unlink()
+    shutil.rmtree(run_dir / "eval")
+    proc3 = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    assert proc3.returncode == 0, proc3.stdout[-3000:] + proc3.stderr[-5000:]
+    assert "resuming from step 2 of 4" in proc3.stdout
+    (resumed,) = load_results(results, "success")
+    assert resumed["resumed_from_step"] == 2 and resumed["train_steps"] == 4
+    assert resumed["commands"][-2].endswith("train_config.json --resume=true")
+    # it continued (LeRobot restored step 2's state; exactness is tests/production/test_resume.py's subject)
+    assert "Resuming data order" in (run_dir / "train.log").read_text(errors="replace")
+    assert (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes() == step2_weights
+    assert json.loads((ckpts / "000004" / "training_state" / "training_step.json").read_text())["step"] == 4
     assert sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*")) == repo_results
 
 
