@@ -90,6 +90,9 @@ class FlowErrorConfig(RunConfig):
     heldout_seed_start: int = 200
     # Frames per batch of the flow sampler (memory only; the result does not depend on it).
     flow_batch_size: int = 32
+    # Also the action generator's error with predicted / ground-truth / zero flow as its plan (3 more
+    # action samplings per frame): does the policy use the flow, and would better flow help?
+    plan_sources: bool = False
 
 
 @dataclass

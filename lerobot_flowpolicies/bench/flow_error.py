@@ -58,7 +58,7 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         raise BenchError(f"held-out seeds {clash[:5]} were also tried for the demos of {demos.root}: "
                          "raise --heldout_seed_start")
     result = flow_endpoint_error(checkpoint, heldout.root, heldout.repo_id, batch_size=cfg.flow_batch_size,
-                                 seed=run.seed, device=cfg.device)
+                                 seed=run.seed, device=cfg.device, plan_sources=cfg.plan_sources)
     return {
         "kind": "flow_error",
         "policy": run.preset.policy_type,
@@ -73,7 +73,8 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         "seed": run.seed,
         "heldout_seeds": heldout.recording.get("episode_seeds"),
         "dataset": heldout.repo_id,
-        **{k: result[k] for k in ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm", "num_inference_steps")},
+        **{k: result[k] for k in ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm", "num_inference_steps",
+                                  "action_l1_by_plan") if k in result},
         "train_steps": training["steps"],
         "commands": [c for c in (heldout.record_command,) if c] + [shlex.join(["flowpolicies-bench", "flow-error", *argv])],
         "commit": git_commit(),

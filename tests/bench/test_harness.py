@@ -455,7 +455,8 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
            "--curve_eval_episodes=0"]
     proc = subprocess.run(run, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    proc = subprocess.run([*bench, "flow-error", *common, "--heldout_episodes=1", "--heldout_seed_start=300"],
+    proc = subprocess.run([*bench, "flow-error", *common, "--heldout_episodes=1", "--heldout_seed_start=300",
+                           "--plan_sources=true"],
                           capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     (path,) = (results / "flow").glob("flow_error__*.json")
@@ -465,6 +466,9 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
     assert row["train_steps"] == 2 and row["trained_by"].endswith(".json")
     assert any("flowpolicies-record" in c and "--seed_start=300" in c for c in row["commands"])
     assert np.isfinite(row["flow_epe_mm"]) and row["flow_epe_mm"] > 0
+    plans = row["action_l1_by_plan"]
+    assert sorted(plans) == ["ground_truth", "predicted", "zero"] and all(np.isfinite(v) and v > 0 for v in plans.values())
+    assert len(set(plans.values())) == 3  # the plan really conditions the 2-step generator
 
     (heldout,) = [p for p in (work / "datasets").iterdir() if p.is_dir() and "_n1_s300" in p.name]
     frames = pd.concat(pd.read_parquet(f) for f in sorted((heldout / "data").glob("**/*.parquet")))

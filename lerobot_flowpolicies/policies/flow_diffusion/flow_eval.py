@@ -1,12 +1,18 @@
 """Flow prediction error of a trained 3dfdp checkpoint on recorded episodes (mean end-point error, mm).
 
     python -m lerobot_flowpolicies.policies.flow_diffusion.flow_eval CKPT --dataset.root=DIR \
-        --dataset.repo_id=local/x --episodes=8,9 [--max_frames=400] [--batch_size=32] [--seed=0]
+        --dataset.repo_id=local/x --episodes=8,9 [--max_frames=400] [--batch_size=32] [--seed=0] \
+        [--plan_sources=true]
 
 For every frame the policy predicts the flow of the recorder's query points (the same deterministic
 FPS rule the policy applies at inference, so these are the points it would pick) with the EMA
 weights and the inference DDIM schedule, and the error ||pred - gt|| of each per-step displacement
 is averaged over the entries the recorder marks valid. Prints and returns a JSON dict.
+
+``plan_sources``: also the action generator's error (L1 of the normalized chunk against the recorded
+actions, padding masked) when its plan embedding comes from the predicted flow (as at inference), the
+ground-truth flow, or zero flow, with the same action noise. Predicted ~ zero means the generator
+ignores the flow; ground truth far below predicted means a better flow predictor would pay off.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ def flow_endpoint_error(
     batch_size: int = 32,
     seed: int = 0,
     device: str = "cpu",
+    plan_sources: bool = False,
 ) -> dict:
     import lerobot_flowpolicies  # noqa: F401
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -56,12 +63,23 @@ def flow_endpoint_error(
     model = policy.inference_model()
     generator = torch.Generator(device=device).manual_seed(seed)
     err_sum, n_valid, n_frames, static_sum = 0.0, 0.0, 0, 0.0
+    action_err = {"predicted": 0.0, "ground_truth": 0.0, "zero": 0.0}
+    action_n = 0.0
     for raw in loader:
-        obs = {k: v for k, v in raw.items() if k.startswith("observation.")}
+        keep_keys = ("action", "action_is_pad") if plan_sources else ()
+        obs = {k: v for k, v in raw.items() if k.startswith("observation.") or k in keep_keys}
         batch = policy._time_batch(pre(obs))
         global_cond, cloud, local = model.encode_observations(batch)
-        queries, _, valid = model.flow_targets(batch)
+        queries, flow_gt, valid = model.flow_targets(batch)
         flow = model.sample_flow(model.query_features(queries, cloud, local), global_cond, generator=generator)
+        if plan_sources:
+            noise = torch.randn(batch["action"].shape, generator=generator, device=device)
+            keep = (~batch["action_is_pad"].bool()).float()[..., None]
+            for name, plan_flow in (("predicted", flow), ("ground_truth", flow_gt), ("zero", torch.zeros_like(flow_gt))):
+                cond = torch.cat([global_cond, model.plan_encoder(plan_flow, queries)], dim=-1)
+                actions = model.sample_actions(cond, noise=noise.clone())
+                action_err[name] += float(((actions - batch["action"]).abs() * keep).sum() / actions.shape[-1])
+            action_n += float(keep.sum())
         pred = flow.transpose(1, 2) * model.flow_scale  # (B, T_f, M, 3) metres
         gt = batch[FLOW_DISPLACEMENTS][:, -1].float()
         v = batch[FLOW_VALID][:, -1].float()
@@ -80,6 +98,8 @@ def flow_endpoint_error(
         "num_inference_steps": policy.config.num_inference_steps,
         "seed": seed,
     }
+    if plan_sources:
+        result["action_l1_by_plan"] = {k: v / max(action_n, 1.0) for k, v in action_err.items()}
     return result
 
 
@@ -98,6 +118,7 @@ def main(argv: list[str] | None = None) -> None:
         batch_size=int(opts.get("batch_size", 32)),
         seed=int(opts.get("seed", 0)),
         device=opts.get("device", "cpu"),
+        plan_sources=opts.get("plan_sources", "false").lower() == "true",
     )
     print(json.dumps(result, indent=2))
     if "output" in opts:
