@@ -276,21 +276,33 @@ def flow_error_lines(rows: list[dict]) -> list[str]:
         return []
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     labels = sorted({_policy_name(r) for r in rows})
-    cell = {(_policy_name(r), r["task"]): r for r in rows}
+    cell: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        cell.setdefault((_policy_name(r), r["task"]), []).append(r)
     lines = ["", "3dfdp flow prediction error on held-out episodes: mean end-point error (mm) of the predicted "
              "per-step query-point displacements over valid entries, in brackets the error of predicting no motion:",
              "", "| policy | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    def fmt(cell_rows: list[dict] | None) -> str:
+        if not cell_rows:
+            return "–"
+        epe = statistics.fmean(r["flow_epe_mm"] for r in cell_rows)
+        zero = statistics.fmean(r["zero_flow_epe_mm"] for r in cell_rows)
+        seeds = f", mean of {len(cell_rows)} training seeds" if len(cell_rows) > 1 else ""
+        return f"{epe:.2f} ({zero:.2f}{seeds})"
+
     for label in labels:
-        vals = [cell.get((label, t)) for t in tasks]
-        lines.append(f"| {label} | " + " | ".join(
-            f"{v['flow_epe_mm']:.2f} ({v['zero_flow_epe_mm']:.2f})" if v else "–" for v in vals) + " |")
+        lines.append(f"| {label} | " + " | ".join(fmt(cell.get((label, t))) for t in tasks) + " |")
     lines.append("")
-    for r in sorted(rows, key=lambda r: (_policy_name(r), r["task"])):
+    for r in sorted(rows, key=lambda r: (_policy_name(r), r["task"], r.get("seed", 0))):
         # the harness command records the held-out episodes itself; the JSON keeps every command
         shown = [c for c in r["commands"] if c.startswith("flowpolicies-bench")] or r["commands"]
+        plans = r.get("action_l1_by_plan")
+        plan_text = ("; action L1 with predicted / ground-truth / zero flow as the plan: "
+                     + " / ".join(f"{plans[k]:.3f}" for k in ("predicted", "ground_truth", "zero"))) if plans else ""
         lines.append(
-            f"- {_policy_name(r)} / {r['task']}: {r['frames']} frames of seeds {r['heldout_seeds']}"
+            f"- {_policy_name(r)} / {r['task']} / seed {r.get('seed', 0)}: {r['frames']} frames of seeds {r['heldout_seeds']}"
             + (f", checkpoint after {r['train_steps']} steps" if r.get("train_steps") else "")
+            + plan_text
             + f", {str(r.get('created', ''))[:10]}, commit {str(r.get('commit', ''))[:10]}: "
             + "; ".join(f"`{c}`" for c in shown))
     return lines

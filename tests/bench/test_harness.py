@@ -420,14 +420,19 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
     (tmp_path / "flow").mkdir()
     (tmp_path / "flow" / "f.json").write_text(json.dumps(row))
     (tmp_path / "flow" / "g.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 1.0}))
+    (tmp_path / "flow" / "h.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 2.0, "seed": 1,
+                                                         "action_l1_by_plan": {"predicted": 0.04, "ground_truth": 0.03,
+                                                                               "zero": 0.07}}))
     (tmp_path / "other.json").write_text(json.dumps({"kind": "data_stack"}))
     rows = load_flow_errors(tmp_path)
-    assert len(rows) == 2
+    assert len(rows) == 3
     lines = flow_error_lines(rows)
     assert "| policy | button-press-v3 | drawer-open-v3 |" in lines
-    assert "| 3dfdp_cpu | 2.45 (2.85) | 1.00 (2.85) |" in lines
-    assert any(line.startswith("- 3dfdp_cpu / button-press-v3: 181 frames of seeds [200, 201], checkpoint after "
-                               "562 steps") and line.endswith(": `flowpolicies-bench flow-error y`") for line in lines)
+    assert "| 3dfdp_cpu | 2.45 (2.85) | 1.50 (2.85, mean of 2 training seeds) |" in lines
+    assert any(line.startswith("- 3dfdp_cpu / button-press-v3 / seed 0: 181 frames of seeds [200, 201], checkpoint "
+                               "after 562 steps") and line.endswith(": `flowpolicies-bench flow-error y`") for line in lines)
+    assert any(line.startswith("- 3dfdp_cpu / drawer-open-v3 / seed 1:") and "zero flow as the plan: 0.040 / 0.030 / 0.070"
+               in line for line in lines)
 
 
 @pytest.mark.slow
