@@ -38,8 +38,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "installing lerobot_policy_flowpolicies and its dependencies into .venv (a few minutes the first time)"
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[test]"
+  # --no-cache-dir: the CUDA build of torch is ~3 GB of wheels that a cache would keep a second copy of
+  .venv/bin/python -m pip install -q --no-cache-dir --upgrade pip
+  .venv/bin/python -m pip install -q --no-cache-dir -e ".[test]"
   echo "$want" > "$stamp"
 fi
 export MUJOCO_GL="${MUJOCO_GL:-egl}"

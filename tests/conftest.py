@@ -1,9 +1,12 @@
 """Shared fixtures: tests record their own small datasets; nothing touches the Hub."""
 
+import atexit
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,11 @@ import pytest
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "disabled")
+# LeRobot loads parquet through `datasets`, which caches an Arrow copy of every dataset it reads;
+# the tests' datasets are throwaway, so their cache goes with the test run instead of ~/.cache.
+if "HF_DATASETS_CACHE" not in os.environ:
+    os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="flowpolicies-test-hf-datasets-")
+    atexit.register(shutil.rmtree, os.environ["HF_DATASETS_CACHE"], ignore_errors=True)
 
 BIN = Path(sys.executable).parent
 

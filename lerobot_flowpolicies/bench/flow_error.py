@@ -14,9 +14,9 @@ import shlex
 from pathlib import Path
 
 from lerobot_flowpolicies.bench.configs import FlowErrorConfig, RunConfig
-from lerobot_flowpolicies.bench.machine import git_commit, machine_info
+from lerobot_flowpolicies.bench.machine import git_commit, machine_info, repo_relative
 from lerobot_flowpolicies.bench.results import safe_name, write_result
-from lerobot_flowpolicies.bench.runner import Bench, BenchError, RunSpec, _relative, plan_runs
+from lerobot_flowpolicies.bench.runner import Bench, BenchError, RunSpec, plan_runs
 
 FLOW_ERROR_DIR = "flow"
 
@@ -65,7 +65,7 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         "variant": run.preset.variant,
         "config": run.preset.config,
         "policy_label": run.preset.label,
-        "trained_by": _relative(trained_by),
+        "trained_by": repo_relative(trained_by),
         "run_id": run_id,
         "env": run.env,
         "task": run.task,

@@ -30,6 +30,14 @@ TRACKED_PACKAGES = (
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def repo_relative(path) -> str:
+    """Paths in result JSONs are repo-relative so that rows read the same on every clone."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

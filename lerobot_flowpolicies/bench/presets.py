@@ -21,7 +21,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lerobot_flowpolicies.bench.machine import REPO_ROOT
+from lerobot_flowpolicies.bench.machine import REPO_ROOT, repo_relative
 
 PRESET_DIR = REPO_ROOT / "configs" / "policies"
 RESERVED_KEYS = {"policy_type", "type", "variant", "train", "input_keys", "exclude_input_keys", "dataset_keys"}
@@ -56,13 +56,6 @@ def cli_value(value) -> str:
     if isinstance(value, (list, tuple, dict)):
         return json.dumps(value, separators=(",", ":"))
     return str(value)
-
-
-def _relative(path: Path) -> str:
-    try:
-        return str(path.resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
 
 
 def resolve_preset(spec: str, preset_dir: Path = PRESET_DIR) -> PolicyPreset:
@@ -109,7 +102,7 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
         spec=spec or str(path),
         policy_type=str(policy_type),
         label=Path(path).stem,
-        config=_relative(Path(path)),
+        config=repo_relative(path),
         variant=raw.get("variant"),
         policy_overrides=overrides,
         train_overrides=dict(train),

@@ -33,7 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_flowpolicies.bench.configs import RunConfig
-from lerobot_flowpolicies.bench.machine import REPO_ROOT, git_commit, machine_info, package_versions
+from lerobot_flowpolicies.bench.machine import REPO_ROOT, git_commit, machine_info, package_versions, repo_relative
 from lerobot_flowpolicies.bench.presets import PolicyPreset, cli_value, resolve_preset, select_input_features
 from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
 from lerobot_flowpolicies.bench.subproc import CommandResult, child_env, executable, run_command
@@ -425,11 +425,13 @@ class Bench:
         resume = self.resumable(run, ds, run_dir)
         if resume is not None:
             # An interrupted run (session end, crash, Ctrl-C): continue from its newest checkpoint with
-            # LeRobot's own --resume (exact: see common/lerobot_patches.py), keeping its plan and budget.
+            # LeRobot's own --resume, keeping its plan and budget. For our three policies the resumed run
+            # matches the uninterrupted one (common/lerobot_patches.py, tests/production/test_resume.py);
+            # LeRobot's own policies may differ slightly (their data order restarts at the epoch).
             plan, resumed_from, model = resume
             steps, calibration, budget = plan["steps"], plan["calibration"], plan["budget"]
             cmd = [executable("lerobot-train"), f"--config_path={model / 'train_config.json'}", "--resume=true"]
-            commands = [*plan["commands"], shlex.join(cmd)]
+            commands = plan["commands"] = [*plan["commands"], shlex.join(cmd)]
             spent = float(plan.get("wall_s_spent", 0.0))
             print(f"{run.run_id(self.cfg.name)}: resuming from step {resumed_from} of {steps} ({model})")
         else:
@@ -620,7 +622,7 @@ class Bench:
             "dataset": {"repo_id": ds.repo_id, "train_repo_id": train_ds.repo_id, "train_columns": kept,
                         "total_episodes": ds.info.get("total_episodes"),
                         "total_frames": ds.info.get("total_frames"), "fps": ds.info.get("fps")},
-            "videos": [_relative(p) for p in overall.get("video_paths", [])][:3],
+            "videos": [repo_relative(p) for p in overall.get("video_paths", [])][:3],
             "device": self.cfg.device,
             "num_threads": self.cfg.num_threads or None,
             "protocol_key": _jsonable(self.protocol_key(run)),
@@ -661,13 +663,6 @@ def _rate(info: dict) -> float:
 def _episodes(task_info: dict) -> list:
     m = task_info.get("metrics", {})
     return [bool(s) for s in m.get("successes", [])]
-
-
-def _relative(path) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
 
 
 def _jsonable(obj):

@@ -1,10 +1,14 @@
 """Two fixes for LeRobot 0.6.1, installed when the plugin is imported (each can be switched off).
 
-Dataset reader speed: with delta timestamps, `DatasetReader._query_hf_dataset` reads
-`hf_dataset[key][indices]`, and in `datasets` 4.x that formats whole rows for every key: on our
-datasets (1024x6 point clouds, 16x100x3 scene flow) one sample costs ~1 s instead of ~0.1 s, so
-training is data-bound. Reading from a per-key single-column view returns the very same tensors
-(tests/test_lerobot_patches.py checks it). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
+Dataset reader speed: LeRobot formats every parquet row through `hf_transform_to_torch`, which
+turns Arrow data into Python lists and then into tensors, and with delta timestamps
+`DatasetReader._query_hf_dataset` reads `hf_dataset[key][indices]`, which in `datasets` 4.x formats
+whole rows for every key. On our datasets (1024x6 point clouds, 16x100x3 scene flow) that made
+3dfdp training data-bound (~11 ms a sample). The patch reads each queried key from a single-column
+view, and where the parquet holds no images or language rows (the only columns that transform does
+more for than `torch.tensor`) it formats with `datasets`' own torch formatter (Arrow -> NumPy ->
+tensor, ~4x faster). Either way the samples are the very same tensors, dtypes included
+(tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
 
 Exact resume: see `install_resume_rng_patch`.
 """
@@ -16,6 +20,7 @@ import os
 import torch
 
 _ORIGINAL = None
+_ORIGINAL_LOAD_HF_DATASET = None
 
 
 def _query_hf_dataset_by_column(self, query_indices: dict[str, list[int]]) -> dict:
@@ -29,15 +34,42 @@ def _query_hf_dataset_by_column(self, query_indices: dict[str, list[int]]) -> di
         if cached is None or cached[0] is not self.hf_dataset:
             cached = cache[key] = (self.hf_dataset, self.hf_dataset.select_columns([key]))
         try:
-            result[key] = torch.stack(cached[1][relative][key])
-        except (KeyError, TypeError, IndexError):
+            values = cached[1][relative][key]
+            result[key] = values if isinstance(values, torch.Tensor) else torch.stack(values)
+        except (KeyError, TypeError, IndexError, RuntimeError):
             return _ORIGINAL(self, query_indices)
     return result
 
 
+def _torch_formattable(hf_dataset) -> bool:
+    """No column that `hf_transform_to_torch` treats specially (PIL images, language rows)."""
+    import datasets
+    from lerobot.datasets.language import LANGUAGE_COLUMNS
+
+    def plain(feature) -> bool:
+        if isinstance(feature, datasets.Value):
+            return feature.dtype not in ("string", "large_string", "null")
+        if isinstance(feature, (datasets.Array2D, datasets.Array3D, datasets.Array4D, datasets.Array5D)):
+            return True
+        if isinstance(feature, (datasets.List, datasets.LargeList)):
+            return plain(feature.feature)
+        return False  # Image, Video, dicts, anything new: LeRobot's own transform
+
+    return not any(k in LANGUAGE_COLUMNS for k in hf_dataset.features) and all(
+        plain(f) for f in hf_dataset.features.values()
+    )
+
+
+def _load_hf_dataset_torch_format(self):
+    hf_dataset = _ORIGINAL_LOAD_HF_DATASET(self)
+    if _torch_formattable(hf_dataset):
+        hf_dataset.set_format("torch")
+    return hf_dataset
+
+
 def install_dataset_query_patch() -> bool:
     """Idempotent; returns whether the patch is active."""
-    global _ORIGINAL
+    global _ORIGINAL, _ORIGINAL_LOAD_HF_DATASET
     if os.environ.get("FLOWPOLICIES_DISABLE_DATASET_PATCH") == "1":
         return False
     from lerobot.datasets import dataset_reader
@@ -45,9 +77,10 @@ def install_dataset_query_patch() -> bool:
     reader = dataset_reader.DatasetReader
     if getattr(reader._query_hf_dataset, "_flowpolicies_patch", False):
         return True
-    _ORIGINAL = reader._query_hf_dataset
+    _ORIGINAL, _ORIGINAL_LOAD_HF_DATASET = reader._query_hf_dataset, reader._load_hf_dataset
     _query_hf_dataset_by_column._flowpolicies_patch = True
     reader._query_hf_dataset = _query_hf_dataset_by_column
+    reader._load_hf_dataset = _load_hf_dataset_torch_format
     return True
 
 
