@@ -18,7 +18,9 @@ watchdog interrupts it at ``budget * wall_tolerance``, falling back to the newes
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
 import hashlib
 import json
 import logging
@@ -154,6 +156,18 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+@contextlib.contextmanager
+def _exclusive(lock_path: Path):
+    """Serialises harness processes building one shared artifact (two seeds of a task share its demos)."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def _move_aside(path: Path) -> None:
     if path.exists():
         dest = path.with_name(f"{path.name}.stale-{dt.datetime.now():%Y%m%d-%H%M%S}")
@@ -202,6 +216,12 @@ class Bench:
         return safe_name(f"{env}_{task}_n{self.cfg.n_demos}_s{self.cfg.demo_seed_start}{flow}{extra}")
 
     def ensure_dataset(self, env: str, task: str) -> Dataset:
+        if self.cfg.dry_run:
+            return self._ensure_dataset(env, task)
+        with _exclusive(self.work / "datasets" / f"{self.dataset_name(env, task)}.lock"):
+            return self._ensure_dataset(env, task)
+
+    def _ensure_dataset(self, env: str, task: str) -> Dataset:
         name = self.dataset_name(env, task)
         root = self.work / "datasets" / name
         marker = self.work / "datasets" / f"{name}.done.json"
@@ -295,12 +315,13 @@ class Bench:
         if self.cfg.dry_run:
             print(shlex.join(cmd))
             return view, sorted(keep)
-        if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
-            _move_aside(root)
-            res = self._run(cmd, self.work / "logs" / f"view_{name}.log", f"dataset view ({len(keep)} columns)")
-            if res.returncode != 0:
-                raise self._fail(f"lerobot-edit-dataset remove_feature on {ds.root}", res)
-            _write_json(marker, {"command": shlex.join(cmd), "dropped": drop, "wall_s": res.wall_s})
+        with _exclusive(ds.root.parent / f"{name}.lock"):
+            if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
+                _move_aside(root)
+                res = self._run(cmd, self.work / "logs" / f"view_{name}.log", f"dataset view ({len(keep)} columns)")
+                if res.returncode != 0:
+                    raise self._fail(f"lerobot-edit-dataset remove_feature on {ds.root}", res)
+                _write_json(marker, {"command": shlex.join(cmd), "dropped": drop, "wall_s": res.wall_s})
         view.info = json.loads((root / "meta" / "info.json").read_text())
         view.view_command = shlex.join(cmd)
         return view, sorted(keep)

@@ -235,6 +235,44 @@ def test_unmarked_dataset_is_moved_aside_and_recorded_again(tmp_path, monkeypatc
     assert list(root.parent.glob(f"{root.name}.stale-*"))
 
 
+def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch):
+    """Two harness processes (e.g. two training seeds) sharing a dataset: the second waits and reuses it."""
+    import threading
+    import time
+
+    from lerobot_flowpolicies.bench.subproc import CommandResult
+
+    bench = Bench(_cfg(tmp_path), show_progress=False)
+    run = plan_runs(bench.cfg)[0]
+    root = bench.work / "datasets" / bench.dataset_name(run.env, run.task)
+    recordings = []
+
+    def slow_record(cmd, log_path, **kw):
+        recordings.append(cmd)
+        (root / "meta").mkdir(parents=True)
+        time.sleep(0.3)  # the other caller arrives while this recording is in progress
+        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}}))
+        return CommandResult(0, 1.0, False, log_path)
+
+    monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", slow_record)
+    found, errors = [], []
+
+    def worker():
+        try:
+            found.append(Bench(_cfg(tmp_path), show_progress=False).ensure_dataset(run.env, run.task).root)
+        except Exception as e:  # noqa: BLE001 - surfaced by the assert below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and found == [root, root]
+    assert len(recordings) == 1
+    assert not list(root.parent.glob(f"{root.name}.stale-*"))
+
+
 def test_eval_seeds_must_not_overlap_demo_seeds(tmp_path):
     bench = Bench(_cfg(tmp_path, eval_seed_start=3, n_eval_episodes=5), show_progress=False)
     root = tmp_path / "ds"
