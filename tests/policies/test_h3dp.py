@@ -404,7 +404,8 @@ def test_preprocessor_converts_depth_and_rejects_bad_depth():
 
 
 # ---------------------------------------------------------------- presets
-@pytest.mark.parametrize("name", ["h3dp_cpu", "h3dp_cpu_no_layering", "h3dp_cpu_no_multiscale", "h3dp_cpu_no_hierarchy"])
+@pytest.mark.parametrize("name", ["h3dp_cpu", "h3dp_cpu_no_layering", "h3dp_cpu_no_multiscale", "h3dp_cpu_no_hierarchy",
+                                  "h3dp_cpu_2obs", "h3dp_cpu_96px"])
 def test_presets_are_valid_h3dp_configs(name):
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
