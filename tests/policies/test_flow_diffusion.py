@@ -167,7 +167,7 @@ def test_flow_scale_from_dataset_stats_and_saved():
                                   "q01": np.array([-0.004, -0.008, 0.0]), "q99": np.array([0.002, 0.003, 0.001])}}
     policy = FlowDiffusion3DPolicy(small_config(), dataset_stats=stats)  # quantile: 1.25 * 0.008
     assert policy.model.flow_scale.item() == pytest.approx(0.01)
-    assert policy.ema_model.flow_scale.item() == pytest.approx(0.01)
+    assert policy.ema.averaged.flow_scale.item() == pytest.approx(0.01)
     max_abs = FlowDiffusion3DPolicy(small_config(flow_normalization="max_abs"), dataset_stats=stats)
     assert max_abs.model.flow_scale.item() == pytest.approx(0.12)
     no_quantiles = {FLOW_DISPLACEMENTS: {k: stats[FLOW_DISPLACEMENTS][k] for k in ("min", "max")}}
@@ -180,24 +180,31 @@ def test_flow_scale_from_dataset_stats_and_saved():
 
 
 def test_ema_decay_schedule_and_update():
-    policy = FlowDiffusion3DPolicy(small_config())
-    assert policy.ema_decay(1) == 0.0
-    assert policy.ema_decay(11) == pytest.approx(1 - 11 ** -0.75)
-    assert policy.ema_decay(10**9) == pytest.approx(0.9999)
+    policy = FlowDiffusion3DPolicy(small_config(ema_update_after_step=1))
+    ema = policy.ema
+    assert ema.decay() == 0.0  # updates 1 and 2 copy (update_after_step=1)
+    ema.num_updates.fill_(11)
+    assert ema.decay() == pytest.approx(1 - 11 ** -0.75)
+    ema.num_updates.fill_(10**9)
+    assert ema.decay() == pytest.approx(0.9999)
+    ema.num_updates.zero_()
     p = next(policy.model.parameters())
-    e = next(policy.ema_model.parameters())
-    with torch.no_grad():
-        p.add_(1.0)
-    policy.update()  # step 1: decay 0 -> copy
-    assert torch.equal(p, e)
+    e = next(ema.averaged.parameters())
+    for _ in range(2):
+        with torch.no_grad():
+            p.add_(1.0)
+        policy.update()  # decay 0 -> copy
+        assert torch.equal(p, e)
     before = e.clone()
     with torch.no_grad():
         p.add_(1.0)
-    policy.update()  # step 2: decay 1 - 2 ** -0.75
+    policy.update()  # third update, step 1 after the copies: decay 1 - 2 ** -0.75
     d = 1 - 2**-0.75
     assert torch.allclose(e, d * before + (1 - d) * p)
-    assert int(policy.num_updates) == 2
-    assert not any(q.requires_grad for q in policy.ema_model.parameters())
+    assert int(policy.num_updates) == 3 and int(ema.num_updates) == 3
+    assert not any(q.requires_grad for q in ema.averaged.parameters())
+    policy.train()
+    assert policy.model.training and not ema.averaged.training  # the average never trains (dropout)
 
 
 def test_schedule_probability_ramps():
@@ -223,7 +230,7 @@ def test_forward_backward_trains_every_branch(source):
     for name in ("point_encoder", "state_mlp", "query_encoder", "flow_denoiser", "plan_encoder", "action_unet"):
         grads = [p.grad for p in getattr(policy.model, name).parameters() if p.grad is not None]
         assert grads and any(g.abs().sum() > 0 for g in grads), f"{name} gets no gradient"
-    assert all(p.grad is None for p in policy.ema_model.parameters())
+    assert all(p.grad is None for p in policy.ema.averaged.parameters())
     if source != "ground_truth":
         assert info["predicted_flow_fraction"] == 1.0
 
@@ -286,9 +293,9 @@ def test_inference_uses_ema_weights():
     torch.manual_seed(1)
     a = policy.predict_action_chunk(synthetic_batch(batch=1))
     reference = FlowDiffusion3DPolicy(small_config())
-    reference.model.load_state_dict(policy.ema_model.state_dict())
+    reference.model.load_state_dict(policy.ema.averaged.state_dict())
     reference.config.use_ema = False
-    reference.ema_model = None
+    reference.ema = None
     reference.eval()
     torch.manual_seed(1)
     assert torch.allclose(a, reference.predict_action_chunk(synthetic_batch(batch=1)))

@@ -184,7 +184,7 @@ def test_renamed_key_is_refused_naming_both_names(saved_policy, tmp_path):
 
 def test_dropped_keys_are_refused_with_count_and_first_few(saved_policy, tmp_path):
     _, path = saved_policy
-    dropped = sorted(k for k in load_file(str(path / "model.safetensors")) if k.startswith("ema_model."))
+    dropped = sorted(k for k in load_file(str(path / "model.safetensors")) if k.startswith("ema.averaged."))
     assert len(dropped) > 5
 
     def drop(weights):

@@ -5,7 +5,6 @@ Design choices and their reasons are in the docstring of ``FlowDiffusion3DConfig
 
 from __future__ import annotations
 
-import copy
 import math
 from collections import deque
 
@@ -17,6 +16,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 
+from lerobot_flowpolicies.common.ema import EMA
 from lerobot_flowpolicies.common.geometry import farthest_point_sampling, gather_points
 from lerobot_flowpolicies.common.keys import (
     FLOW_DISPLACEMENTS,
@@ -380,24 +380,18 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
                 )
         self.model = FlowDiffusion3DModel(config)
         self.model.set_flow_scale_from_stats(dataset_stats)
+        # Optimizer steps so far: drives the flow-source schedule (the EMA keeps its own count).
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
-        self.ema_model: FlowDiffusion3DModel | None = None
-        if config.use_ema:
-            self.ema_model = copy.deepcopy(self.model)
-            self.ema_model.requires_grad_(False)
-            self.ema_model.eval()
+        self.ema = EMA(
+            self.model, power=config.ema_power, inv_gamma=config.ema_inv_gamma, min_decay=config.ema_min_decay,
+            max_decay=config.ema_max_decay, update_after_step=config.ema_update_after_step,
+        ) if config.use_ema else None
         self.last_flow: dict[str, Tensor] | None = None
         self._flow_viz_count = 0
         self.reset()
 
     def get_optim_params(self):
         return self.model.parameters()
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if self.ema_model is not None:
-            self.ema_model.eval()  # the EMA copy never trains (no dropout noise in its outputs)
-        return self
 
     def reset(self):
         self._queues = {
@@ -407,28 +401,15 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         }
 
     # -- EMA -------------------------------------------------------------------------------
-    def ema_decay(self, step: int) -> float:
-        c = self.config
-        step = step - c.ema_update_after_step - 1
-        if step <= 0:
-            return 0.0
-        value = 1 - (1 + step / c.ema_inv_gamma) ** -c.ema_power
-        return max(c.ema_min_decay, min(value, c.ema_max_decay))
-
     @torch.no_grad()
     def update(self):
         """Called by lerobot-train after every optimizer step: counts steps and moves the EMA copy."""
         self.num_updates += 1
-        if self.ema_model is None:
-            return
-        decay = self.ema_decay(int(self.num_updates))
-        for ema_p, p in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
-            ema_p.mul_(decay).add_(p.detach().to(ema_p.dtype), alpha=1 - decay)
-        for ema_b, b in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
-            ema_b.copy_(b)
+        if self.ema is not None:
+            self.ema.update(self.model)
 
     def inference_model(self) -> FlowDiffusion3DModel:
-        return self.ema_model if self.ema_model is not None else self.model
+        return self.ema.averaged if self.ema is not None else self.model
 
     # -- input checks --------------------------------------------------------------------
     def _check_inputs(self, batch: dict[str, Tensor], with_time: bool) -> None:
