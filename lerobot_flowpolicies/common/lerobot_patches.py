@@ -6,7 +6,7 @@ turns Arrow data into Python lists and then into tensors, and with delta timesta
 whole rows for every key. On our datasets (1024x6 point clouds, 16x100x3 scene flow) that made
 3dfdp training data-bound (~11 ms a sample). The patch reads each queried key from a single-column
 view, and where the parquet holds no images or language rows (the only columns that transform does
-more for than `torch.tensor`) it formats with `datasets`' own torch formatter (Arrow -> NumPy ->
+more for than `torch.tensor`) and the dataset has no videos, it formats with `datasets`' own torch formatter (Arrow -> NumPy ->
 tensor, ~4x faster). Either way the samples are the very same tensors, dtypes included
 (tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
 
@@ -62,7 +62,9 @@ def _torch_formattable(hf_dataset) -> bool:
 
 def _load_hf_dataset_torch_format(self):
     hf_dataset = _ORIGINAL_LOAD_HF_DATASET(self)
-    if _torch_formattable(hf_dataset):
+    # Datasets with videos keep LeRobot's transform: its frame-timestamp query (`_get_query_timestamps`)
+    # expects the list of scalar tensors that transform returns, not one tensor.
+    if not self._meta.video_keys and _torch_formattable(hf_dataset):
         hf_dataset.set_format("torch")
     return hf_dataset
 
