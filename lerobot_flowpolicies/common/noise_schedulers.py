@@ -28,6 +28,17 @@ def make_noise_scheduler(
     )
     if name in ("DDIM", "DDPM"):
         kwargs.update(clip_sample=clip_sample, clip_sample_range=clip_sample_range)
+    elif clip_sample:
+        # DPM-Solver has no clip_sample: it turns each noise prediction into x0 = (x - sigma_t eps) / alpha_t,
+        # and with the cosine schedule alpha_t at t = T-1 is ~5e-4 (T = 100), so an unclipped x0 reaches the
+        # thousands and the chunk ends as +-1 after clamping. Its thresholding with sample_max_value 1 is
+        # exactly DDIM's clip of x0 to [-1, 1].
+        if clip_sample_range != 1.0:
+            raise ValueError(
+                f"clip_sample with the DPMSolver scheduler clips x0 to [-1, 1] only; got clip_sample_range="
+                f"{clip_sample_range} (use DDIM/DDPM for another range, or clip_sample=False)"
+            )
+        kwargs.update(thresholding=True, sample_max_value=1.0, dynamic_thresholding_ratio=1.0)
     if name == "DDIM":
         kwargs.update(set_alpha_to_one=True, steps_offset=0)
     return SCHEDULERS[name](**kwargs)
