@@ -235,6 +235,26 @@ def test_forward_backward_trains_every_branch(source):
         assert info["predicted_flow_fraction"] == 1.0
 
 
+@pytest.mark.parametrize("trains_encoder", [True, False])
+def test_flow_loss_gradient_into_shared_encoder_is_optional(trains_encoder):
+    torch.manual_seed(0)
+    policy = FlowDiffusion3DPolicy(small_config(action_loss_weight=0.0, action_flow_source="ground_truth",
+                                                flow_loss_trains_encoder=trains_encoder))
+    with torch.no_grad():  # leave the zero-initialised modulation, which blocks the global feature's gradient
+        for param in policy.model.flow_denoiser.parameters():
+            param.add_(0.01 * torch.randn_like(param))
+    policy.train()
+    loss, _ = policy.forward(synthetic_batch())
+    loss.backward()
+
+    def grad_norm(name):
+        return sum(float(p.grad.abs().sum()) for p in getattr(policy.model, name).parameters() if p.grad is not None)
+
+    assert grad_norm("query_encoder") > 0 and grad_norm("flow_denoiser") > 0
+    for shared in ("point_encoder", "state_mlp"):
+        assert (grad_norm(shared) > 0) == trains_encoder, shared
+
+
 def test_use_flow_false_is_dp3_like_and_needs_no_labels():
     policy = FlowDiffusion3DPolicy(small_config(use_flow=False))
     assert not hasattr(policy.model, "flow_denoiser")
@@ -503,7 +523,8 @@ def test_flow_viz_hook_writes_pngs_during_rollout(tmp_path):
 
 
 # -- presets --------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["3dfdp_cpu.json", "3dfdp_cpu_noflow.json", "3dfdp_cpu_predicted.json"])
+@pytest.mark.parametrize("name", ["3dfdp_cpu.json", "3dfdp_cpu_noflow.json", "3dfdp_cpu_predicted.json",
+                                  "3dfdp_cpu_flowweight01.json", "3dfdp_cpu_flowdetach.json"])
 def test_cpu_presets_are_valid_config_overrides(name):
     from lerobot_flowpolicies.bench.presets import load_preset_file
 

@@ -92,6 +92,9 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     prediction, L1 losses, L = flow_loss_weight * L_F + action_loss_weight * L_A, trained jointly.
     The flow L1 is averaged over the recorder's validity mask only (future frames past the episode
     end are not supervised; their ground truth is zero motion when fed to the action generator).
+    ``flow_loss_trains_encoder=false`` (not in the paper, which trains everything jointly) lets only
+    the action loss shape the shared PointNet and state MLP: the flow branch reads their features
+    through a stop-gradient and trains its own query encoder and denoiser.
 
     Optimizer (paper): AdamW lr 1e-4, betas (0.95, 0.999), weight decay 1e-6, cosine schedule with
     500 warm-up steps. EMA (as Diffusion Policy / DP3): after every optimizer step ``policy.update()``
@@ -159,6 +162,8 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     flow_scale: float = 0.01  # metres per normalized unit (constant normalization / no stats)
     flow_scale_min: float = 1e-3  # floor for a stats-based scale (a dataset with a static scene)
     flow_loss_weight: float = 1.0
+    # false = stop the flow loss's gradient at the shared PointNet / state features (see the docstring)
+    flow_loss_trains_encoder: bool = True
 
     # -- plan embedding and action generator --------------------------------------------------
     plan_conv_channels: tuple[int, ...] = (64, 128)

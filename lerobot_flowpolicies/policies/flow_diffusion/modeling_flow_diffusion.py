@@ -266,9 +266,12 @@ class FlowDiffusion3DModel(nn.Module):
         loss = torch.zeros((), device=global_cond.device)
         if cfg.use_flow:
             query_points, flow_gt, valid = self.flow_targets(batch)
-            query_cond = self.query_features(query_points, cloud, local)
+            flow_global, flow_local = global_cond, local
+            if not cfg.flow_loss_trains_encoder:
+                flow_global, flow_local = global_cond.detach(), local.detach()
+            query_cond = self.query_features(query_points, cloud, flow_local)
             noisy, noise, t = self._noise_pair(flow_gt, self.flow_scheduler)
-            pred = self.flow_denoiser(noisy, t, query_cond, global_cond)
+            pred = self.flow_denoiser(noisy, t, query_cond, flow_global)
             err = (pred - self._target(flow_gt, noise)).abs() * valid[..., None]
             flow_loss = err.sum() / (valid.sum() * 3).clamp(min=1.0)
             loss = loss + cfg.flow_loss_weight * flow_loss
