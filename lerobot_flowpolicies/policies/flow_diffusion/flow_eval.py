@@ -60,7 +60,7 @@ def flow_endpoint_error(
                         delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     indices = list(range(len(ds)))[: max_frames or None]
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False)
-    model = policy.inference_model()
+    model = policy.inference_model
     generator = torch.Generator(device=device).manual_seed(seed)
     err_sum, n_valid, n_frames, static_sum = 0.0, 0.0, 0, 0.0
     action_err = {"predicted": 0.0, "ground_truth": 0.0, "zero": 0.0}

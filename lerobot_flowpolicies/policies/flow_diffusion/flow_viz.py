@@ -179,7 +179,7 @@ def predict_flow_for_frame(policy, preprocessor, frame: dict, seed: int | None =
     # a dataset frame is unbatched but has the n_obs_steps time dim: add the batch dim ourselves
     obs = {k: torch.as_tensor(v)[None] for k, v in frame.items() if k.startswith("observation.")}
     batch = policy._time_batch(preprocessor(obs))
-    model = policy.inference_model()
+    model = policy.inference_model
     global_cond, cloud, local = model.encode_observations(batch)
     queries, _, valid = model.flow_targets(batch)
     generator = None if seed is None else torch.Generator(device=global_cond.device).manual_seed(seed)

@@ -411,7 +411,9 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         if self.ema is not None:
             self.ema.update(self.model)
 
+    @property
     def inference_model(self) -> FlowDiffusion3DModel:
+        """The EMA average when there is one (what inference and the saved policy use)."""
         return self.ema.averaged if self.ema is not None else self.model
 
     # -- input checks --------------------------------------------------------------------
@@ -482,7 +484,7 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         else:
             batch = self._time_batch({k: batch[k] for k in (OBS_STATE, OBS_POINT_CLOUD) if k in batch})
         self._check_inputs(batch, with_time=True)
-        actions, flow = self.inference_model().generate(batch, noise=noise, flow_noise=flow_noise, generator=generator)
+        actions, flow = self.inference_model.generate(batch, noise=noise, flow_noise=flow_noise, generator=generator)
         self.last_flow = None if flow is None else {**flow, "point_cloud": batch[OBS_POINT_CLOUD][:, -1]}
         if flow is not None and self.config.flow_viz_dir:
             self._log_flow_viz()
