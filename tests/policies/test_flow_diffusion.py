@@ -240,7 +240,7 @@ def test_flow_loss_gradient_into_shared_encoder_is_optional(trains_encoder):
     torch.manual_seed(0)
     policy = FlowDiffusion3DPolicy(small_config(action_loss_weight=0.0, action_flow_source="ground_truth",
                                                 flow_loss_trains_encoder=trains_encoder))
-    with torch.no_grad():  # leave the zero-initialised modulation, which blocks the global feature's gradient
+    with torch.no_grad():  # move off the zero-initialised modulation, which would block the global feature's gradient
         for param in policy.model.flow_denoiser.parameters():
             param.add_(0.01 * torch.randn_like(param))
     policy.train()

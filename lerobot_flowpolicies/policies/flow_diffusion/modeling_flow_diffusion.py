@@ -413,7 +413,7 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
 
     @property
     def inference_model(self) -> FlowDiffusion3DModel:
-        """The EMA average when there is one (what inference and the saved policy use)."""
+        """The EMA average when there is one: what inference uses."""
         return self.ema.averaged if self.ema is not None else self.model
 
     # -- input checks --------------------------------------------------------------------
