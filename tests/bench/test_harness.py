@@ -118,6 +118,37 @@ def test_preset_file_rules(tmp_path):
     assert cli_value({"a": 1}) == '{"a":1}' and cli_value(0.5) == "0.5"
 
 
+def test_preset_extends_merges_parent_then_child(tmp_path):
+    (tmp_path / "h3dp_base.json").write_text(json.dumps(
+        {"_comment": "base", "variant": None, "train": {"batch_size": 32, "num_workers": 0}, "horizon": 16, "lr": 1e-4}))
+    (tmp_path / "h3dp_mid.json").write_text(json.dumps(
+        {"extends": "h3dp_base", "variant": "mid", "train": {"batch_size": 8}, "lr": 3e-4}))
+    (tmp_path / "h3dp_leaf.json").write_text(json.dumps({"extends": "h3dp_mid", "variant": "leaf", "depth": 2}))
+    leaf = load_preset_file(tmp_path / "h3dp_leaf.json")
+    assert leaf.variant == "leaf" and leaf.label == "h3dp_leaf" and leaf.policy_type == "h3dp"
+    # parent keys keep their order, overridden in place; new keys come last; train merged key by key
+    assert leaf.policy_args() == ["--policy.horizon=16", "--policy.lr=0.0003", "--policy.depth=2"]
+    assert leaf.train_overrides == {"batch_size": 8, "num_workers": 0}
+    (tmp_path / "h3dp_a.json").write_text(json.dumps({"extends": "h3dp_b"}))
+    (tmp_path / "h3dp_b.json").write_text(json.dumps({"extends": "h3dp_a"}))
+    with pytest.raises(ValueError, match="'extends' loops"):
+        load_preset_file(tmp_path / "h3dp_a.json")
+    (tmp_path / "h3dp_orphan.json").write_text(json.dumps({"extends": "h3dp_missing"}))
+    with pytest.raises(FileNotFoundError, match="'extends' must name a preset.*found 'h3dp_missing'"):
+        load_preset_file(tmp_path / "h3dp_orphan.json")
+
+
+def test_variant_presets_differ_from_their_base_only_where_they_say():
+    """The shipped ablation presets resolve to their base's flags plus their own keys."""
+    for child, base in (("h3dp_cpu_no_layering", "h3dp_cpu"), ("3dfdp_cpu_flowdetach", "3dfdp_cpu"),
+                        ("3dfa_cpu_ddpm", "3dfa_cpu")):
+        c, b = resolve_preset(child), resolve_preset(base)
+        own = json.loads(c.path.read_text())
+        changed = {k for k in c.policy_overrides if c.policy_overrides[k] != b.policy_overrides.get(k)}
+        assert changed and changed <= set(own), (child, changed)
+        assert c.variant is not None and c.train_overrides == b.train_overrides
+
+
 def test_select_input_features_drops_depth_and_is_channel_first():
     feats = {
         "observation.state": {"dtype": "float32", "shape": [4], "names": None},

@@ -404,16 +404,19 @@ def test_preprocessor_converts_depth_and_rejects_bad_depth():
 
 
 # ---------------------------------------------------------------- presets
-@pytest.mark.parametrize("name", ["h3dp_cpu", "h3dp_cpu_no_layering", "h3dp_cpu_no_multiscale", "h3dp_cpu_no_hierarchy",
-                                  "h3dp_cpu_2obs", "h3dp_cpu_96px"])
-def test_presets_are_valid_h3dp_configs(name):
+@pytest.mark.parametrize("name, variant", [
+    ("h3dp_cpu", None), ("h3dp_cpu_no_layering", "no_layering"), ("h3dp_cpu_no_multiscale", "no_multiscale"),
+    ("h3dp_cpu_no_hierarchy", "no_hierarchy"), ("h3dp_cpu_2obs", "2obs"), ("h3dp_cpu_96px", "96px"),
+    ("h3dp_cpu_sample", "sample_prediction"),
+])
+def test_presets_are_valid_h3dp_configs(name, variant):
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     preset = resolve_preset(name)
     assert preset.policy_type == "h3dp"
     cfg = H3DPConfig(**preset.policy_overrides)
-    variant = name.removeprefix("h3dp_cpu").removeprefix("_") or None
     assert preset.variant == variant
+    assert cfg.prediction_type == ("sample" if variant == "sample_prediction" else "epsilon")
     assert cfg.use_depth_layering == (variant != "no_layering")
     assert cfg.use_multiscale == (variant != "no_multiscale")
     assert cfg.use_hierarchical_conditioning == (variant != "no_hierarchy")
