@@ -407,7 +407,9 @@ def test_preprocessor_converts_depth_and_rejects_bad_depth():
 @pytest.mark.parametrize("name, variant", [
     ("h3dp_cpu", None), ("h3dp_cpu_no_layering", "no_layering"), ("h3dp_cpu_no_multiscale", "no_multiscale"),
     ("h3dp_cpu_no_hierarchy", "no_hierarchy"), ("h3dp_cpu_2obs", "2obs"), ("h3dp_cpu_96px", "96px"),
-    ("h3dp_cpu_sample", "sample_prediction"),
+    ("h3dp_cpu_sample", "sample_prediction"), ("h3dp_cpu_sample_no_layering", "sample_no_layering"),
+    ("h3dp_cpu_sample_no_multiscale", "sample_no_multiscale"), ("h3dp_cpu_sample_no_hierarchy", "sample_no_hierarchy"),
+    ("h3dp_cpu_sample_aloha", "sample_prediction"),
 ])
 def test_presets_are_valid_h3dp_configs(name, variant):
     from lerobot_flowpolicies.bench.presets import resolve_preset
@@ -416,10 +418,11 @@ def test_presets_are_valid_h3dp_configs(name, variant):
     assert preset.policy_type == "h3dp"
     cfg = H3DPConfig(**preset.policy_overrides)
     assert preset.variant == variant
-    assert cfg.prediction_type == ("sample" if variant == "sample_prediction" else "epsilon")
-    assert cfg.use_depth_layering == (variant != "no_layering")
-    assert cfg.use_multiscale == (variant != "no_multiscale")
-    assert cfg.use_hierarchical_conditioning == (variant != "no_hierarchy")
+    assert cfg.prediction_type == ("sample" if (variant or "").startswith("sample") else "epsilon")
+    assert cfg.use_depth_layering == (not (variant or "").endswith("no_layering"))
+    assert cfg.use_multiscale == (not (variant or "").endswith("no_multiscale"))
+    assert cfg.use_hierarchical_conditioning == (not (variant or "").endswith("no_hierarchy"))
+    assert (cfg.depth_min, cfg.depth_max) == ((0.4, 0.85) if name.endswith("aloha") else (0.5, 2.0))
     assert json.loads((REPO / "configs" / "policies" / f"{name}.json").read_text())["_comment"]
 
 
