@@ -200,6 +200,24 @@ def test_inference_goes_coarse_to_fine_and_ablation_scale_choice():
     assert single._scale_index(t, training=False).tolist() == [0, 0, 0, 0]
 
 
+def test_generate_actions_with_one_fixed_scale():
+    """scale=k conditions every step on scale k: finest == the no-hierarchy schedule, coarsest differs."""
+    torch.manual_seed(0)
+    cfg = small_config(num_inference_steps=8)
+    policy = H3DPPolicy(cfg).eval()
+    batch = synthetic_batch(cfg, b=2)
+    obs = (batch[RGB], batch[DEPTH], batch[OBS_STATE])
+    noise = torch.randn(2, cfg.horizon, 4)
+    finest = policy.generate_actions(*obs, noise=noise, scale=3)
+    coarsest = policy.generate_actions(*obs, noise=noise, scale=0)
+    hierarchical = policy.generate_actions(*obs, noise=noise)
+    policy.config.use_hierarchical_conditioning = False
+    assert torch.equal(policy.generate_actions(*obs, noise=noise), finest)
+    assert not torch.allclose(finest, coarsest) and not torch.allclose(hierarchical, finest)
+    with pytest.raises(ValueError, match="scale must index one of the 4 active scales, got 4"):
+        policy.generate_actions(*obs, noise=noise, scale=4)
+
+
 # ---------------------------------------------------------------- policy
 def test_config_prunes_features_and_picks_camera():
     cfg = small_config()
@@ -468,3 +486,12 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tmp_path):
         torch.manual_seed(0)
         actions.append(post(p.select_action(dict(batch))))
     assert torch.equal(actions[0], actions[1]) and torch.isfinite(actions[0]).all()
+
+    # held-out action error by conditioning scale (what the README's h3dp analysis reports)
+    from lerobot_flowpolicies.policies.h3dp.action_eval import held_out_action_error
+
+    res = held_out_action_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], frame_stride=2, max_frames=6,
+                                batch_size=4)
+    assert res["frames"] == 6 and set(res["action_l1"]) == {"hierarchical", "finest", "coarsest", "zero"}
+    assert all(math.isfinite(v) and v >= 0 for v in res["action_l1"].values())
+    assert res["action_l1"]["zero"] > 0

@@ -267,12 +267,18 @@ class H3DPPolicy(FlowPolicyPretrained, PreTrainedPolicy):
 
     # ---- inference ---------------------------------------------------------------------------
     @torch.no_grad()
-    def generate_actions(self, rgb: Tensor, depth: Tensor, state: Tensor, noise: Tensor | None = None) -> Tensor:
-        """Full chunk (B, horizon, A) from stacked observations; interval k uses scale-k conditions."""
+    def generate_actions(self, rgb: Tensor, depth: Tensor, state: Tensor, noise: Tensor | None = None,
+                         scale: int | None = None) -> Tensor:
+        """Full chunk (B, horizon, A) from stacked observations; interval k uses scale-k conditions.
+
+        ``scale`` conditions every step on that one scale instead (analysis: ``action_eval``).
+        """
         cfg = self.config
         model = self.inference_model
         conds, _ = model.conditions(rgb, depth, state)
         b = rgb.shape[0]
+        if scale is not None and not 0 <= scale < conds.shape[1]:
+            raise ValueError(f"scale must index one of the {conds.shape[1]} active scales, got {scale}")
         shape = (b, cfg.horizon, cfg.action_feature.shape[0])
         x = noise.to(conds) if noise is not None else torch.randn(shape, device=conds.device, dtype=conds.dtype)
         if tuple(x.shape) != shape:
@@ -281,7 +287,7 @@ class H3DPPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         rows = torch.arange(b, device=conds.device)
         for t in self.noise_scheduler.timesteps:
             tt = t.to(conds.device).long().expand(b)
-            k = self._scale_index(tt, training=False)
+            k = self._scale_index(tt, training=False) if scale is None else torch.full_like(tt, scale)
             out = model.unet(x, tt, conds[rows, k])
             x = self.noise_scheduler.step(out, t, x).prev_sample
         if cfg.clip_sample:
