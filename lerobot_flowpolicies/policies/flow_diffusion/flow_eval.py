@@ -1,4 +1,4 @@
-"""Flow prediction error of a trained 3dfdp checkpoint on recorded episodes (mean end-point error, mm).
+r"""Flow prediction error of a trained 3dfdp checkpoint on recorded episodes (mean end-point error, mm).
 
     python -m lerobot_flowpolicies.policies.flow_diffusion.flow_eval CKPT --dataset.root=DIR \
         --dataset.repo_id=local/x --episodes=8,9 [--max_frames=400] [--batch_size=32] [--seed=0] \
@@ -17,12 +17,11 @@ ignores the flow; ground truth far below predicted means a better flow predictor
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import torch
 
+from lerobot_flowpolicies.common.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
 from lerobot_flowpolicies.common.keys import FLOW_DISPLACEMENTS, FLOW_VALID, SCENE_FLOW_KEYS
 
 
@@ -104,25 +103,11 @@ def flow_endpoint_error(
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0].startswith("--"):
-        print(__doc__, file=sys.stderr)
-        raise SystemExit(2)
-    opts = dict(a.removeprefix("--").split("=", 1) for a in args[1:])
-    result = flow_endpoint_error(
-        args[0],
-        dataset_root=opts["dataset.root"],
-        repo_id=opts.get("dataset.repo_id", "local/dataset"),
-        episodes=[int(e) for e in opts["episodes"].split(",")] if opts.get("episodes") else None,
-        max_frames=int(opts["max_frames"]) if "max_frames" in opts else None,
-        batch_size=int(opts.get("batch_size", 32)),
-        seed=int(opts.get("seed", 0)),
-        device=opts.get("device", "cpu"),
-        plan_sources=opts.get("plan_sources", "false").lower() == "true",
-    )
-    print(json.dumps(result, indent=2))
-    if "output" in opts:
-        Path(opts["output"]).write_text(json.dumps(result, indent=2))
+    checkpoint, opts = parse_checkpoint_args(argv, __doc__)
+    emit_json(flow_endpoint_error(
+        checkpoint, plan_sources=opts.get("plan_sources", "false").lower() == "true",
+        **dataset_options(opts, batch_size=32),
+    ), opts)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Held-out action error of a trained h3dp checkpoint, by which visual scale conditions the denoiser.
+r"""Held-out action error of a trained h3dp checkpoint, by which visual scale conditions the denoiser.
 
     python -m lerobot_flowpolicies.policies.h3dp.action_eval CKPT --dataset.root=DIR \
         --dataset.repo_id=local/x [--episodes=0,1] [--frame_stride=3] [--max_frames=400] [--batch_size=64] [--seed=0]
@@ -18,12 +18,12 @@ what a working hierarchy looks like). Prints and returns a JSON dict.
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import torch
 from lerobot.utils.constants import ACTION
+
+from lerobot_flowpolicies.common.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
 
 SCALE_MODES = ("hierarchical", "finest", "coarsest")
 
@@ -90,27 +90,10 @@ def held_out_action_error(
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0].startswith("--"):
-        print(__doc__, file=sys.stderr)
-        raise SystemExit(2)
-    opts = dict(a.removeprefix("--").split("=", 1) for a in args[1:])
-    if "dataset.root" not in opts:
-        raise SystemExit("--dataset.root=DIR (a LeRobotDataset with the policy's camera, depth and state) is required")
-    result = held_out_action_error(
-        args[0],
-        dataset_root=opts["dataset.root"],
-        repo_id=opts.get("dataset.repo_id", "local/dataset"),
-        episodes=[int(e) for e in opts["episodes"].split(",")] if opts.get("episodes") else None,
-        frame_stride=int(opts.get("frame_stride", 1)),
-        max_frames=int(opts["max_frames"]) if "max_frames" in opts else None,
-        batch_size=int(opts.get("batch_size", 64)),
-        seed=int(opts.get("seed", 0)),
-        device=opts.get("device", "cpu"),
-    )
-    print(json.dumps(result, indent=2))
-    if "output" in opts:
-        Path(opts["output"]).write_text(json.dumps(result, indent=2))
+    checkpoint, opts = parse_checkpoint_args(argv, __doc__)
+    emit_json(held_out_action_error(
+        checkpoint, frame_stride=int(opts.get("frame_stride", 1)), **dataset_options(opts, batch_size=64)
+    ), opts)
 
 
 if __name__ == "__main__":
