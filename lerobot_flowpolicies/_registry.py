@@ -18,7 +18,8 @@ REGISTERING_MODULES = (
 def register_all() -> None:
     for name in REGISTERING_MODULES:
         importlib.import_module(name)
-    from lerobot_flowpolicies.common.lerobot_patches import install_dataset_query_patch, install_resume_rng_patch
+    from lerobot_flowpolicies.common import lerobot_patches
 
-    install_dataset_query_patch()
-    install_resume_rng_patch()
+    lerobot_patches.install_dataset_query_patch()
+    lerobot_patches.install_resume_rng_patch()
+    lerobot_patches.install_history_keys_patch()

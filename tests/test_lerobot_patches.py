@@ -66,3 +66,34 @@ def test_video_datasets_keep_lerobots_transform(metaworld_dataset, tmp_path):
                                           depth_as_video=True)
     ds = _same_samples_as_stock_reader(root, "local/video")
     assert ds.meta.video_keys and ds.hf_dataset.format["type"] != "torch"
+
+
+def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset):
+    """3dfa reads 3 end-effector poses per sample but one RGB-D frame; other configs keep LeRobot's windows."""
+    from lerobot.datasets import factory
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_flowpolicies.common import lerobot_patches
+    from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
+
+    assert lerobot_patches.install_history_keys_patch()
+    assert factory.resolve_delta_timestamps is lerobot_patches._resolve_delta_timestamps_for_history_keys
+    meta = LeRobotDataset("local/mw_test", root=metaworld_dataset).meta
+    dt = 1 / meta.fps
+
+    deltas = factory.resolve_delta_timestamps(FlowMatchActor3DConfig(n_obs_steps=3, horizon=4, n_action_steps=2), meta)
+    assert set(deltas) == {"observation.ee_pose", "action"}
+    assert deltas["observation.ee_pose"] == pytest.approx([-2 * dt, -dt, 0.0])
+    assert deltas["action"] == pytest.approx([0.0, dt, 2 * dt, 3 * dt])
+    stock = lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(FlowMatchActor3DConfig(n_obs_steps=3), meta)
+    assert stock["observation.images.corner2_depth"] == pytest.approx([-2 * dt, -dt, 0.0])
+
+    sample = LeRobotDataset("local/mw_test", root=metaworld_dataset, delta_timestamps=deltas)[5]
+    assert sample["observation.ee_pose"].shape[0] == 3
+    height, width = meta.features["observation.images.corner2"]["shape"][:2]
+    assert tuple(sample["observation.images.corner2"].shape) == (3, height, width)
+    assert tuple(sample["observation.images.corner2_depth"].shape) == (1, height, width)
+
+    diffusion = DiffusionConfig(n_obs_steps=2)
+    assert factory.resolve_delta_timestamps(diffusion, meta) == lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(diffusion, meta)

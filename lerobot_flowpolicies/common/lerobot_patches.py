@@ -1,4 +1,4 @@
-"""Two fixes for LeRobot 0.6.1, installed when the plugin is imported (each can be switched off).
+"""Three fixes for LeRobot 0.6.1, installed when the plugin is imported (each can be switched off).
 
 Dataset reader speed: LeRobot formats every parquet row through `hf_transform_to_torch`, which
 turns Arrow data into Python lists and then into tensors, and with delta timestamps
@@ -10,7 +10,8 @@ more for than `torch.tensor`) and the dataset has no videos, it formats with `da
 tensor, ~4x faster). Either way the samples are the very same tensors, dtypes included
 (tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
 
-Exact resume: see `install_resume_rng_patch`.
+Exact resume: see `install_resume_rng_patch`. Per-key observation history: see
+`install_history_keys_patch`.
 """
 
 from __future__ import annotations
@@ -148,4 +149,43 @@ def install_resume_rng_patch() -> bool:
         for attr, (original, replacement) in replacements.items():
             if namespace.get(attr) is original:
                 setattr(module, attr, replacement)
+    return True
+
+
+# --- observation history for the keys that use it ----------------------------------------------
+# LeRobot's `resolve_delta_timestamps` gives every `observation.*` key the config's
+# `observation_delta_indices`. 3dfa needs nhist = 3 end-effector poses but encodes only the current
+# RGB-D frame, so stock LeRobot decodes 3 images and 3 depth maps per sample to use one of each (a third
+# of a 3dfa training step on ALOHA). A config that names `observation_history_keys` gets the history
+# for those keys only; the other observation keys are read for the current frame (no time dim), exactly
+# what the env gives at inference. Configs without the attribute (or with None) are untouched.
+_ORIGINAL_RESOLVE_DELTA_TIMESTAMPS = None
+
+
+def _resolve_delta_timestamps_for_history_keys(cfg, ds_meta):
+    delta_timestamps = _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(cfg, ds_meta)
+    history_keys = getattr(cfg, "observation_history_keys", None)
+    if delta_timestamps is None or history_keys is None:
+        return delta_timestamps
+    kept = {k: v for k, v in delta_timestamps.items() if not k.startswith("observation.") or k in history_keys}
+    return kept or None
+
+
+def install_history_keys_patch() -> bool:
+    """Idempotent; returns whether the patch is active. FLOWPOLICIES_DISABLE_HISTORY_KEYS_PATCH=1 keeps LeRobot's.
+
+    Rebinds the name in `lerobot.datasets.factory` (which `make_dataset` calls) and in `lerobot.datasets`
+    (its re-export).
+    """
+    global _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS
+    if os.environ.get("FLOWPOLICIES_DISABLE_HISTORY_KEYS_PATCH") == "1":
+        return False
+    import lerobot.datasets as datasets_pkg
+    from lerobot.datasets import factory
+
+    if _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS is None:
+        _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS = factory.resolve_delta_timestamps
+    for module in (factory, datasets_pkg):
+        if getattr(module, "resolve_delta_timestamps", None) is _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS:
+            module.resolve_delta_timestamps = _resolve_delta_timestamps_for_history_keys
     return True

@@ -78,9 +78,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         encoder, which is never downloaded.
       - Sampled positions (delta mode: deltas) are clamped to the normalised [-1, 1] box, i.e. the
         demonstrated range plus the margin (``clamp_to_workspace``); the authors do not clamp.
-      - LeRobot gives every ``observation.*`` key the same history, so nhist = 3 also loads 3 frames of
-        each image and depth map (only the last is encoded); about 1.8x the data-loading time of
-        ``n_obs_steps=1`` on the recorded Meta-World data.
+      - LeRobot gives every ``observation.*`` key the same history; ``observation_history_keys`` narrows it to
+        the end-effector pose (the plugin's patch of ``resolve_delta_timestamps``, common/lerobot_patches.py), so
+        training reads one RGB-D frame per camera, the one that is encoded, as at inference.
       - No image/point augmentation (the authors use random affine + resized crops).
     """
 
@@ -196,6 +196,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     @property
     def action_delta_indices(self) -> list:
         return list(range(self.horizon))
+
+    @property
+    def observation_history_keys(self) -> tuple[str, ...]:
+        """Only the proprio history is used; images, depth and calibration are read for the current frame."""
+        return (keys.OBS_EE_POSE,)
 
     @property
     def resolved_num_inference_steps(self) -> int:

@@ -274,11 +274,12 @@ class H3DPPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         ``scale`` conditions every step on that one scale instead (analysis: ``action_eval``).
         """
         cfg = self.config
+        n_scales = len(cfg.active_scales)
+        if scale is not None and not 0 <= scale < n_scales:
+            raise ValueError(f"scale must index one of the {n_scales} active scales, got {scale}")
         model = self.inference_model
         conds, _ = model.conditions(rgb, depth, state)
         b = rgb.shape[0]
-        if scale is not None and not 0 <= scale < conds.shape[1]:
-            raise ValueError(f"scale must index one of the {conds.shape[1]} active scales, got {scale}")
         shape = (b, cfg.horizon, cfg.action_feature.shape[0])
         x = noise.to(conds) if noise is not None else torch.randn(shape, device=conds.device, dtype=conds.dtype)
         if tuple(x.shape) != shape:
