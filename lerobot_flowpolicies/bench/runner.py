@@ -89,6 +89,7 @@ class TrainOutcome:
     checkpoints: list[tuple[int, Path]] = field(default_factory=list)
     budget: dict = field(default_factory=dict)
     resumed_from: int | None = None  # the checkpoint step an interrupted training continued from
+    commit: str | None = None  # the code the model was trained with (a reused training keeps its own)
 
 
 def expand_tasks(env: str, tasks: list[str]) -> list[str]:
@@ -442,7 +443,7 @@ class Bench:
             if final.exists():
                 return TrainOutcome(final, done["steps"], done["wall_s"], done["commands"], done.get("stopped_early", False),
                                     done.get("calibration"), done.get("metrics", {}), ckpts, done.get("budget", {}),
-                                    done.get("resumed_from_step"))
+                                    done.get("resumed_from_step"), done.get("commit"))
         resume = self.resumable(run, ds, run_dir)
         if resume is not None:
             # An interrupted run (session end, crash, Ctrl-C): continue from its newest checkpoint with
@@ -478,7 +479,7 @@ class Bench:
             cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
             commands.append(shlex.join(cmd))
             plan = {"steps": steps, "save_freq": save_freq, "log_freq": log_freq, "command": shlex.join(cmd),
-                    "calibration": calibration, "budget": budget, "commands": commands}
+                    "calibration": calibration, "budget": budget, "commands": commands, "commit": git_commit()}
         # the watchdog's budget counts the wall time earlier attempts already used
         deadline = self.cfg.train_wall_s * self.cfg.wall_tolerance - spent if self.cfg.train_wall_s else None
         if deadline is not None:
@@ -514,11 +515,11 @@ class Bench:
         stopped = res.interrupted or final_step < steps
         wall = spent + res.wall_s
         outcome = TrainOutcome(final, final_step, wall, commands, stopped, calibration, dict(last_metrics), ckpts, budget,
-                               resumed_from)
+                               resumed_from, plan.get("commit"))
         _write_json(run_dir / "train_done.json", {
             "checkpoint": str(final), "steps": final_step, "wall_s": wall, "commands": commands,
             "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics, "budget": budget,
-            "resumed_from_step": resumed_from,
+            "resumed_from_step": resumed_from, "commit": outcome.commit,
         })
         return outcome
 
@@ -647,7 +648,9 @@ class Bench:
             "device": self.cfg.device,
             "num_threads": self.cfg.num_threads or None,
             "protocol_key": _jsonable(self.protocol_key(run)),
-            "commit": git_commit(),
+            # the training's commit: a --force re-run that reuses a finished training must not relabel it
+            "commit": outcome.commit or git_commit(),
+            "eval_commit": git_commit(),
             "machine": machine_info(),
             "versions": package_versions(),
             "created": dt.datetime.now().astimezone().isoformat(timespec="seconds"),

@@ -240,9 +240,10 @@ def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_pat
     (model.parent / "training_state").mkdir()
     (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
     (run_dir / "train_done.json").write_text(json.dumps(
-        {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"]}))
+        {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"], "commit": "0ldc0de"}))
     out = bench.train(run, ds, run_dir)
     assert out.checkpoint == model and out.steps == 5 and out.wall_s == 12.0 and out.checkpoints == [(5, model)]
+    assert out.commit == "0ldc0de"  # a reused training keeps the commit it was trained at
 
 
 def test_unmarked_dataset_is_moved_aside_and_recorded_again(tmp_path, monkeypatch):
@@ -444,6 +445,7 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     row = rows[0]
     assert row["policy"] == "diffusion" and row["preset"] == "cpu-smoke" and row["train_steps"] == 4
     assert row["n_eval_episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0
+    assert row["commit"] == json.loads((work / "runs" / row["run_id"] / "train_done.json").read_text())["commit"]
     assert row["eval_seeds"][0] == 100000 and max(row["demo_seeds"]) < 100000
     assert any("lerobot-train" in c for c in row["commands"]) and any("lerobot-eval" in c for c in row["commands"])
     assert "observation.point_cloud" not in row["dataset"]["train_columns"]
