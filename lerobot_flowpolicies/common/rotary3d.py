@@ -50,27 +50,28 @@ class RotaryPositionEncoding3D(nn.Module):
         head = torch.arange(n_pairs) // pairs_per_head
         local = torch.arange(n_pairs) % pairs_per_head
         first = head * head_dim + 2 * local
-        self.register_buffer("pair_axis", axis, persistent=False)
-        self.register_buffer("pair_freq", freq, persistent=False)
-        self.register_buffer("pair_first", first, persistent=False)
         # partner channel for the rotate-half trick (its sign lives in the code's sin); unpaired
         # channels map to themselves with sin = 0
         partner = torch.arange(d_model)
         partner[first], partner[first + 1] = first + 1, first
         self.register_buffer("partner", partner, persistent=False)
+        # the same layout per channel, so a code is one gather + cos + sin (no scatter): both members of
+        # a pair share its axis and frequency; unpaired channels get frequency 0 (angle 0) and sign 0
+        channel_axis = torch.zeros(d_model, dtype=torch.long)
+        channel_freq = torch.zeros(d_model)
+        channel_sign = torch.zeros(d_model)
+        for member, sign in ((first, -1.0), (first + 1, 1.0)):
+            channel_axis[member], channel_freq[member], channel_sign[member] = axis, freq, sign
+        self.register_buffer("channel_axis", channel_axis, persistent=False)
+        self.register_buffer("channel_freq", channel_freq, persistent=False)
+        self.register_buffer("channel_sign", channel_sign, persistent=False)
 
     @torch.no_grad()
     def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
         if xyz.shape[-1] != 3:
             raise ValueError(f"rotary positions must be (..., 3) xyz, got shape {tuple(xyz.shape)}")
-        angle = xyz.float()[..., self.pair_axis] * self.pair_freq  # (..., P)
-        shape = xyz.shape[:-1] + (self.d_model,)
-        cos = torch.ones(shape, device=xyz.device)
-        sin = torch.zeros(shape, device=xyz.device)
-        c, s = torch.cos(angle), torch.sin(angle)
-        cos[..., self.pair_first], cos[..., self.pair_first + 1] = c, c
-        sin[..., self.pair_first], sin[..., self.pair_first + 1] = -s, s
-        return cos, sin
+        angle = xyz.float().index_select(-1, self.channel_axis) * self.channel_freq  # (..., d_model)
+        return torch.cos(angle), torch.sin(angle) * self.channel_sign
 
     def rotate(self, x: Tensor, code: tuple[Tensor, Tensor]) -> Tensor:
         """Apply the rotation to channels of x (B, N, d_model)."""
@@ -164,16 +165,20 @@ class RotaryAttentionLayer(nn.Module):
         self.ffn_norm = nn.LayerNorm(d_model)
         self.ffn_adaln = AdaLN(d_model) if use_adaln else None
 
-    def forward(self, x, context, rotary, x_code, context_code, context_padding_mask=None, cond=None):
-        """``context`` may be this layer's precomputed ``(k, v)`` (cross-attention only)."""
+    def forward(self, x, context, rotary, x_code, context_code, context_padding_mask=None, cond=None,
+                num_outputs: int | None = None):
+        """``context`` may be this layer's precomputed ``(k, v)`` (cross-attention only); a self-attention
+        layer given ``num_outputs`` returns only the first that many tokens (all still serve as keys)."""
         q = x if self.attn_adaln is None or cond is None else self.attn_adaln(x, cond)
         if self.is_self:
-            kv, context_code = q, x_code
+            # only the kept tokens query; all of them stay keys
+            query, query_code = q, x_code
+            if num_outputs is not None:
+                x, query, query_code = x[:, :num_outputs], q[:, :num_outputs], tuple(c[:, :num_outputs] for c in x_code)
+            attended = self.attn(query, q, q, rotary, query_code, x_code, key_padding_mask=context_padding_mask)
         else:  # the authors modulate only the queries in cross-attention
-            kv = context
-        x = self.attn_norm(x + self.attn_dropout(
-            self.attn(q, kv, kv, rotary, x_code, context_code, key_padding_mask=context_padding_mask)
-        ))
+            attended = self.attn(q, context, context, rotary, x_code, context_code, key_padding_mask=context_padding_mask)
+        x = self.attn_norm(x + self.attn_dropout(attended))
         h = x if self.ffn_adaln is None or cond is None else self.ffn_adaln(x, cond)
         return self.ffn_norm(h + self.ffn(h))
 
@@ -203,9 +208,16 @@ class RotaryTransformer(nn.Module):
         return [layer.attn.project_keys(context, context, rotary, context_code) for layer in self.layers]
 
     def forward(self, x, rotary, x_code, context=None, context_code=None, padding_mask=None, cond=None,
-                context_kv: list[tuple[Tensor, Tensor]] | None = None):
-        """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self)."""
+                context_kv: list[tuple[Tensor, Tensor]] | None = None, num_outputs: int | None = None):
+        """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self).
+
+        ``num_outputs`` (self-attention): return only the first that many tokens; the last layer then
+        computes nothing for the others, the same result as slicing the full output.
+        """
+        if num_outputs is not None and not self.is_self:
+            raise ValueError("num_outputs is for self-attention stacks (is_self=True)")
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             x = layer(x, context if context_kv is None else context_kv[i], rotary, x_code, context_code,
-                      padding_mask, cond)
+                      padding_mask, cond, num_outputs if i == last else None)
         return x

@@ -130,6 +130,43 @@ def test_rotary_attention_scores_invariant_to_common_translation(d_model, heads)
     assert (s0 - s2).abs().max() > 1e-2
 
 
+def test_rotary_code_hand_built_for_an_odd_head_dim():
+    """Head dim 5 (2 pairs + 1 unrotated channel), 2 heads: 4 pairs over x, y, z as (1, 1, 2) with
+    per-axis frequencies 1 (x, y) and 1, 1/sqrt(base) (z), each laid out inside its head."""
+    rope = RotaryPositionEncoding3D(10, 2, base=100.0)
+    cos, sin = rope(torch.tensor([[[0.5, 2.0, -1.0]]]))
+    ang = [0.5, 0.5, 2.0, 2.0, 0.0, -1.0, -1.0, -0.1, -0.1, 0.0]  # z's second pair: -1 * 100^(-1/2)
+    sign = [-1, 1, -1, 1, 0, -1, 1, -1, 1, 0]
+    assert torch.allclose(cos[0, 0], torch.cos(torch.tensor(ang)), atol=1e-6)
+    assert torch.allclose(sin[0, 0], torch.tensor(sign) * torch.sin(torch.tensor(ang)), atol=1e-6)
+
+
+def test_self_attention_stack_with_num_outputs_equals_slicing_the_full_output():
+    """The heads keep only the trajectory tokens: skipping the rest in the last layer changes nothing."""
+    from lerobot_flowpolicies.common.rotary3d import RotaryTransformer
+
+    torch.manual_seed(0)
+    stack = RotaryTransformer(2, 24, 4, 24, dropout=0.0, use_adaln=True, is_self=True).eval()
+    for layer in stack.layers:  # AdaLN starts as the identity; make it matter
+        for adaln in (layer.attn_adaln, layer.ffn_adaln):
+            torch.nn.init.normal_(adaln.modulation[-1].weight, std=0.2)
+    rope = RotaryPositionEncoding3D(24, 4)
+    x, cond, code = torch.randn(2, 9, 24), torch.randn(2, 24), rope(torch.randn(2, 9, 3))
+    pad = torch.zeros(2, 9, dtype=torch.bool)
+    pad[1, 6:] = True
+    full = stack(x, rope, code, padding_mask=pad, cond=cond)
+    kept = stack(x, rope, code, padding_mask=pad, cond=cond, num_outputs=4)
+    assert kept.shape == (2, 4, 24)
+    assert torch.allclose(kept, full[:, :4], atol=1e-6)
+    # the dropped tokens still act as keys: changing one changes the kept outputs
+    x2 = x.clone()
+    x2[:, 5] += 1.0
+    assert (stack(x2, rope, code, padding_mask=pad, cond=cond, num_outputs=4) - kept).abs().max() > 1e-3
+    cross = RotaryTransformer(1, 24, 4, 24, is_self=False)
+    with pytest.raises(ValueError, match="num_outputs is for self-attention"):
+        cross(x, rope, code, x, code, num_outputs=4)
+
+
 # ---------------------------------------------------------------------------------------------
 # scene tokens
 # ---------------------------------------------------------------------------------------------

@@ -411,12 +411,12 @@ class FlowMatchActor3DModel(nn.Module):
         pad = torch.cat([torch.zeros(b, n_traj, dtype=torch.bool, device=traj.device), obs["sampled_pad"]], dim=1)
         seq = self.self_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond)
         pos_feats = self.position_proj(
-            self.position_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond)[:, :n_traj]
+            self.position_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond, num_outputs=n_traj)
         )
         out = [self.position_head(pos_feats)]
         if self.use_rotation:
             rot_feats = self.rotation_proj(
-                self.rotation_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond)[:, :n_traj]
+                self.rotation_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond, num_outputs=n_traj)
             )
             out.append(self.rotation_head(rot_feats))
         pred = torch.cat(out, dim=-1).view(b, t_len, arms, self.traj_dim)
