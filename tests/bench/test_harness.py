@@ -141,7 +141,7 @@ def test_preset_extends_merges_parent_then_child(tmp_path):
 def test_variant_presets_differ_from_their_base_only_where_they_say():
     """The shipped ablation presets resolve to their base's flags plus their own keys."""
     for child, base in (("h3dp_cpu_no_layering", "h3dp_cpu"), ("3dfdp_cpu_flowdetach", "3dfdp_cpu"),
-                        ("3dfa_cpu_ddpm", "3dfa_cpu")):
+                        ("3dfa_cpu_ddpm", "3dfa_cpu"), ("diffusion_cpu_ddpm100", "diffusion_cpu")):
         c, b = resolve_preset(child), resolve_preset(base)
         own = json.loads(c.path.read_text())
         changed = {k for k in c.policy_overrides if c.policy_overrides[k] != b.policy_overrides.get(k)}
