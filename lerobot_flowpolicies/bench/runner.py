@@ -605,6 +605,7 @@ class Bench:
             curve.append({"step": outcome.steps, "success_rate": _rate(info), "n_episodes": overall.get("n_episodes")})
 
         per_episode = [ep for t in info.get("per_task", []) for ep in _episodes(t)]
+        eval_commit = git_commit()
         row = {
             "kind": "success",
             "schema_version": SCHEMA_VERSION,
@@ -649,8 +650,8 @@ class Bench:
             "num_threads": self.cfg.num_threads or None,
             "protocol_key": _jsonable(self.protocol_key(run)),
             # the training's commit: a --force re-run that reuses a finished training must not relabel it
-            "commit": outcome.commit or git_commit(),
-            "eval_commit": git_commit(),
+            "commit": outcome.commit or eval_commit,
+            "eval_commit": eval_commit,
             "machine": machine_info(),
             "versions": package_versions(),
             "created": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
