@@ -212,7 +212,8 @@ class RotaryTransformer(nn.Module):
         """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self).
 
         ``num_outputs`` (self-attention): return only the first that many tokens; the last layer then
-        computes nothing for the others, the same result as slicing the full output.
+        computes no queries, output projection or FFN for the others (they remain keys and values),
+        the same result as slicing the full output.
         """
         if num_outputs is not None and not self.is_self:
             raise ValueError("num_outputs is for self-attention stacks (is_self=True)")
