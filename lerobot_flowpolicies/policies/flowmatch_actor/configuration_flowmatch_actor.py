@@ -17,6 +17,8 @@ from lerobot_flowpolicies.common import keys
 ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
 EE_POSE_PER_ARM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
 ACTION_PER_ARM = {"ee_quat": 8, "ee_6d": 10}
+# diffusers' schedules that need no extra arguments (lerobot's DiffuserSchedulerConfig builds them).
+LR_SCHEDULES = ("constant", "constant_with_warmup", "linear", "cosine", "cosine_with_restarts", "polynomial")
 
 
 class FlowMatchActorInputError(ValueError):
@@ -60,11 +62,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     self-attention layers in each of the position and rotation heads, as in the authors' code), nhist 3,
     stride-8 feature pyramid level, density-biased sampling of 1/4 of the scene tokens (8 neighbours),
     rectified flow with logit-normal(0, 1.5) times and 5 Euler steps, loss 30 L1(pos) + 10 L1(rot) +
-    BCE(gripper), AdamW lr 1e-4 betas (0.9, 0.95) weight decay 1e-10, grad clip 10, constant LR. The paper
-    trains 300k iterations at batch 256 (``--steps=300000 --batch_size=256``) with frozen CLIP RN50
-    (``backbone=clip_rn50`` + a local ``RN50.pt`` + ``freeze_backbone=true``); CLIP weights are never
-    downloaded, so the default backbone is a ResNet-50 trained from scratch. See configs/policies/3dfa_cpu.json
-    for a CPU-size preset.
+    BCE(gripper), AdamW lr 1e-4 betas (0.9, 0.95) weight decay 1e-10, grad clip 10, constant LR
+    (``scheduler_name`` null). The paper trains 300k iterations at batch 256 (``--steps=300000
+    --batch_size=256``) with frozen CLIP RN50 (``backbone=clip_rn50`` + a local ``RN50.pt`` +
+    ``freeze_backbone=true``); CLIP weights are never downloaded, so the default backbone is a ResNet-50
+    trained from scratch. See configs/policies/3dfa_cpu.json for a CPU-size preset.
 
     Choices where the paper is silent or where LeRobot differs (documented deviations):
       - Rotary pairs are laid out per head so each head is exactly relative (see common/rotary3d.py).
@@ -159,11 +161,17 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-10
     optimizer_grad_clip_norm: float = 10.0
+    # LR schedule: None = the authors' constant rate; a diffusers schedule name (e.g. "cosine") decays
+    # over ``--steps``, which helps when the budget is a few epochs rather than 300k iterations.
+    scheduler_name: str | None = None
+    scheduler_warmup_steps: int = 500
 
     def __post_init__(self):
         super().__post_init__()
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.scheduler_name is not None and self.scheduler_name not in LR_SCHEDULES:
+            raise ValueError(f"scheduler_name must be null or one of {LR_SCHEDULES}, got {self.scheduler_name!r}")
         if self.noise_model not in ("rectified_flow", "ddpm"):
             raise ValueError(f"noise_model must be 'rectified_flow' or 'ddpm', got {self.noise_model!r}")
         if self.scene_sampling not in ("density", "fps"):
