@@ -8,6 +8,9 @@ from pathlib import Path
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import DiffuserSchedulerConfig
 
+# diffusers' schedules that need no extra arguments (lerobot's DiffuserSchedulerConfig builds them).
+LR_SCHEDULES = ("constant", "constant_with_warmup", "linear", "cosine", "cosine_with_restarts", "polynomial")
+
 
 class SharedPolicyPresets:
     """Optimizer/scheduler presets from ``optimizer_*`` / ``scheduler_*`` fields and the observation
@@ -35,6 +38,14 @@ class SharedPolicyPresets:
                 f"dataset in use has actions of shape {current_shape}; evaluate/fine-tune it on the env and "
                 "control mode it was trained on (e.g. a 4-D Meta-World policy cannot drive aloha_3d's 14-D joints)"
             )
+
+    def check_scheduler_name(self) -> None:
+        """Reject an unknown LR schedule at config time: diffusers would only fail once the dataset has loaded."""
+        name = getattr(self, "scheduler_name", None)
+        if name is not None and name not in LR_SCHEDULES:
+            raise ValueError(f"scheduler_name must be null or one of {LR_SCHEDULES}, got {name!r}")
+        if getattr(self, "scheduler_warmup_steps", 0) < 0:
+            raise ValueError(f"scheduler_warmup_steps must be >= 0, got {self.scheduler_warmup_steps}")
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

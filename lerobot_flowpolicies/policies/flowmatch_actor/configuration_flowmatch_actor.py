@@ -17,8 +17,6 @@ from lerobot_flowpolicies.common import keys
 ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
 EE_POSE_PER_ARM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
 ACTION_PER_ARM = {"ee_quat": 8, "ee_6d": 10}
-# diffusers' schedules that need no extra arguments (lerobot's DiffuserSchedulerConfig builds them).
-LR_SCHEDULES = ("constant", "constant_with_warmup", "linear", "cosine", "cosine_with_restarts", "polynomial")
 
 
 class FlowMatchActorInputError(ValueError):
@@ -162,16 +160,16 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     optimizer_weight_decay: float = 1e-10
     optimizer_grad_clip_norm: float = 10.0
     # LR schedule: None = the authors' constant rate; a diffusers schedule name (e.g. "cosine") decays
-    # over ``--steps``, which helps when the budget is a few epochs rather than 300k iterations.
+    # over ``--steps``. Measured on ALOHA TransferCube (README): cosine lowers the training loss at a
+    # few-epoch budget (pos L1 0.06 vs 0.086) but not closed-loop reward (avg max 0.50 vs 1.22).
     scheduler_name: str | None = None
     scheduler_warmup_steps: int = 500
 
     def __post_init__(self):
         super().__post_init__()
+        self.check_scheduler_name()
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
-        if self.scheduler_name is not None and self.scheduler_name not in LR_SCHEDULES:
-            raise ValueError(f"scheduler_name must be null or one of {LR_SCHEDULES}, got {self.scheduler_name!r}")
         if self.noise_model not in ("rectified_flow", "ddpm"):
             raise ValueError(f"noise_model must be 'rectified_flow' or 'ddpm', got {self.noise_model!r}")
         if self.scene_sampling not in ("density", "fps"):
