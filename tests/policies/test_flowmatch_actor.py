@@ -334,6 +334,27 @@ def test_forward_backward_and_inference(cams, ee_dim, action_dim, noise_model):
     assert all(a.shape == (2, action_dim) for a in actions)
 
 
+def test_without_history_only_the_current_pose_conditions_the_actions():
+    """nhist 1 (preset 3dfa_cpu_nhist1): the dataset gives (B, 1, D) poses, select_action gets (B, D)."""
+    cfg = small_config(n_obs_steps=1, n_action_steps=1)  # a new chunk at every call
+    policy = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(4))
+    assert policy.model.proprio_queries.weight.shape[0] == 1  # one query per arm and history step
+    batch = synthetic_batch(("front",), nhist=1)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    torch.optim.SGD(policy.parameters(), lr=0.1).step()  # AdaLN starts as identity: make the pose matter
+    policy.eval()
+    obs = {k: v[:, -1] for k, v in batch.items() if k.startswith("observation.")}
+    torch.manual_seed(0)
+    first = policy.select_action(obs)
+    policy.reset()
+    older = dict(obs, **{keys.OBS_EE_POSE: obs[keys.OBS_EE_POSE] + 0.3})
+    policy.select_action(older)  # an earlier, different pose must not leak into the next chunk
+    torch.manual_seed(0)
+    assert torch.equal(policy.select_action(obs), first)
+
+
 def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     cams = ("front", "wrist")
     policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
@@ -447,14 +468,16 @@ def test_bad_configs_fail_clearly():
 def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
-    schedules = {}
-    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine"):
+    schedules, history = {}, {}
+    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
                                         for k, v in preset.policy_overrides.items()})
         assert cfg.backbone_num_stages <= 4
         schedules[name] = cfg.get_scheduler_preset()
+        history[name] = cfg.observation_delta_indices
+    assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 
