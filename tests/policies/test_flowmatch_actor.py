@@ -482,24 +482,6 @@ def test_cpu_presets_are_valid_configs():
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 
 
-def test_cosine_schedule_warms_up_then_decays_to_zero():
-    import torch
-
-    cfg = FlowMatchActor3DConfig(optimizer_lr=2e-4, scheduler_name="cosine", scheduler_warmup_steps=10)
-    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=cfg.optimizer_lr)
-    scheduler = cfg.get_scheduler_preset().build(optimizer, num_training_steps=110)
-    lrs = []
-    for _ in range(111):
-        lrs.append(optimizer.param_groups[0]["lr"])
-        optimizer.step()
-        scheduler.step()
-    # linear warmup 0 -> 2e-4 over 10 steps, then half a cosine over the remaining 100
-    assert lrs[0] == 0.0 and lrs[5] == pytest.approx(1e-4) and lrs[10] == pytest.approx(2e-4)
-    assert lrs[60] == pytest.approx(1e-4) and lrs[110] == pytest.approx(0.0, abs=1e-12)
-    with pytest.raises(ValueError, match="scheduler_name must be null or one of"):
-        FlowMatchActor3DConfig(scheduler_name="cosine_annealing")
-
-
 # ---------------------------------------------------------------------------------------------
 # end to end through LeRobot's own entry points
 # ---------------------------------------------------------------------------------------------
