@@ -39,7 +39,11 @@ class SharedPolicyPresets:
                 "control mode it was trained on (e.g. a 4-D Meta-World policy cannot drive aloha_3d's 14-D joints)"
             )
 
-    def check_scheduler_name(self) -> None:
+    def __post_init__(self):
+        super().__post_init__()
+        self._check_lr_schedule()
+
+    def _check_lr_schedule(self) -> None:
         """Reject an unknown LR schedule at config time: diffusers would only fail once the dataset has loaded."""
         name = getattr(self, "scheduler_name", None)
         if name is not None and name not in LR_SCHEDULES:

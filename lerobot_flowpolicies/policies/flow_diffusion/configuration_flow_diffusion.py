@@ -214,7 +214,6 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        self.check_scheduler_name()
         if self.action_flow_source not in ACTION_FLOW_SOURCES:
             raise ValueError(f"action_flow_source must be one of {ACTION_FLOW_SOURCES}, got {self.action_flow_source!r}")
         if self.flow_normalization not in FLOW_NORMALIZATIONS:

@@ -167,7 +167,6 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        self.check_scheduler_name()
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.noise_model not in ("rectified_flow", "ddpm"):

@@ -193,7 +193,6 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        self.check_scheduler_name()
         if self.depth_unit not in DEPTH_UNIT_SCALE:
             raise ValueError(f"depth_unit must be one of {sorted(DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
         if self.layering_n < 1:
