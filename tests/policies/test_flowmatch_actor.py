@@ -255,6 +255,55 @@ def test_ee_quat_actions_round_trip_through_the_internal_trajectory():
     assert torch.isclose(model.trajectory_to_actions(traj, torch.logit(grip))[0, 0, 0], model.pos_max[0])
 
 
+def test_relative_positions_are_offsets_from_the_end_effector_in_a_fixed_box():
+    cfg = small_config(ee_dim=16, action_dim=16, relative_positions=True, relative_position_range=0.2)
+    model = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(16)).model
+    assert torch.allclose(model.pos_min, torch.full((3,), -0.2)) and torch.allclose(model.pos_max, torch.full((3,), 0.2))
+    action = synthetic_batch(("front",), ee_dim=16, action_dim=16)[keys.ACTION]
+    ee_now = torch.tensor([[[0.1, 0.5, 0.2], [-0.1, 0.5, 0.3]], [[0.0, 0.0, 0.0], [0.3, 0.2, 0.1]]])
+    for arm in range(2):  # within 15 cm of the gripper
+        action[..., arm * 8: arm * 8 + 3] = ee_now[:, None, arm] + 0.15 * action[..., arm * 8: arm * 8 + 3]
+    action[0, 1, 0:3] = torch.tensor([0.2, 0.4, 0.25])  # arm 0 is 10 cm, -10 cm, 5 cm from its gripper
+    action[..., 10] = ee_now[:, None, 1, 2] + 0.3  # arm 1 goes 30 cm up: beyond the 20 cm box
+    traj, grip = model.actions_to_trajectory(action, ee_now)
+    assert torch.allclose(traj[0, 1, 0, :3], torch.tensor([0.5, -0.5, 0.25]), atol=1e-5)
+    # tokens sit at the world points; outputs go back to them, offsets clamped to the box
+    assert torch.allclose(model.token_positions(traj, ee_now)[0, 1, 0], torch.tensor([0.2, 0.4, 0.25]), atol=1e-6)
+    back = model.trajectory_to_actions(traj, torch.logit(grip), ee_now)
+    assert torch.allclose(back[..., 10], ee_now[:, None, 1, 2] + 0.2, atol=1e-5)
+    keep = [i for i in range(16) if i != 10]
+    assert torch.allclose(back[..., keep], action[..., keep], atol=1e-5)
+    with pytest.raises(ValueError, match="needs the current end-effector position"):
+        model.actions_to_trajectory(action)
+
+
+@pytest.mark.parametrize("relative", [True, False])
+def test_relative_positions_make_the_actions_move_with_the_scene(relative):
+    """Shifting cameras, end-effectors and demonstrations by one vector: with relative positions the
+    sampled chunk shifts by exactly that vector (3D relative attention sees the same geometry); in world
+    coordinates it does not."""
+    cfg = small_config(ee_dim=16, action_dim=16, relative_positions=relative)
+    policy = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(16))
+    batch = synthetic_batch(("front",), ee_dim=16, action_dim=16)
+    policy.forward(batch)[0].backward()
+    torch.optim.SGD(policy.parameters(), lr=0.1).step()  # AdaLN starts as identity: make the poses matter
+    policy.eval()
+    shift = torch.tensor([0.05, -0.03, 0.02])
+    moved = dict(batch)
+    moved[keys.extrinsics_key("front")] = batch[keys.extrinsics_key("front")].clone()
+    moved[keys.extrinsics_key("front")][..., :3, 3] += shift
+    moved[keys.OBS_EE_POSE] = batch[keys.OBS_EE_POSE].clone()
+    for arm in range(2):
+        moved[keys.OBS_EE_POSE][..., arm * 8: arm * 8 + 3] += shift
+    noise = torch.randn(2, cfg.horizon, 2, 9)
+    before = policy.predict_action_chunk(batch, noise=noise)
+    after = policy.predict_action_chunk(moved, noise=noise)
+    expected = before.clone()
+    for arm in range(2):
+        expected[..., arm * 8: arm * 8 + 3] += shift
+    assert torch.allclose(after, expected, atol=1e-4) == relative
+
+
 # ---------------------------------------------------------------------------------------------
 # rectified flow
 # ---------------------------------------------------------------------------------------------
@@ -461,6 +510,10 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DPolicy(small_config(backbone="clip_rn50", use_group_norm=False))
     with pytest.raises(ValueError, match="noise_model"):
         FlowMatchActor3DConfig(noise_model="ddim")
+    with pytest.raises(ValueError, match="relative_position_range must be > 0 metres, got 0"):
+        FlowMatchActor3DConfig(relative_positions=True, relative_position_range=0)
+    with pytest.raises(FlowMatchActorInputError, match="delta_xyz actions found here are relative already"):
+        FlowMatchActor3DPolicy(small_config(relative_positions=True))
     with pytest.raises(RuntimeError, match="normaliser is unset"):
         FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
 
@@ -469,7 +522,8 @@ def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     schedules, history = {}, {}
-    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1"):
+    relative = {}
+    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
@@ -477,7 +531,9 @@ def test_cpu_presets_are_valid_configs():
         assert cfg.backbone_num_stages <= 4
         schedules[name] = cfg.get_scheduler_preset()
         history[name] = cfg.observation_delta_indices
+        relative[name] = cfg.relative_positions
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
+    assert [n for n, r in relative.items() if r] == ["3dfa_cpu_relative"]
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 

@@ -43,6 +43,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         normalised deltas, and the trajectory tokens sit at the 3D points the deltas reach when integrated
         from the current end-effector position. These actions carry no rotation (Meta-World keeps the hand
         orientation fixed), so the rotation input, head and loss are dropped.
+      With ``relative_positions`` the ``ee_*`` positions are denoised as offsets from each arm's current
+      end-effector position (the authors' "relative" trajectories) instead of world points: the target then
+      only moves with the scene relative to the gripper, which is what the 3D relative attention sees.
+      Offsets are normalised by ``relative_position_range`` metres (the dataset stats hold absolute
+      positions, not offsets); tokens and outputs are still placed at the world points.
       Joint-space actions (e.g. ALOHA's 14-D joints) are rejected: 3DFA attends in 3D from where the
       end-effector is going, so it needs end-effector trajectories (record ALOHA with ``control="ee"``).
 
@@ -116,6 +121,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     workspace_margin: float = 0.04  # metres added to the action position min/max
     clamp_to_workspace: bool = True  # clamp sampled positions (deltas) to that normalised [-1, 1] box
     delta_margin_fraction: float = 0.05
+    relative_positions: bool = False  # ee_* modes: denoise offsets from the current end-effector position
+    relative_position_range: float = 0.15  # metres mapped to +-1 (ALOHA's 16-step chunks move <= 0.12 m)
 
     # Scene encoder.
     backbone: str = "resnet50"  # resnet18/34/50/101 or clip_rn50
@@ -194,6 +201,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise ValueError(f"depth_unit must be one of {sorted(keys.DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
         if self.gripper_range is not None and (len(self.gripper_range) != 2 or self.gripper_range[0] >= self.gripper_range[1]):
             raise ValueError(f"gripper_range must be [low, high] with low < high, got {self.gripper_range}")
+        if self.relative_position_range <= 0:
+            raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
 
@@ -248,16 +257,24 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                     f"action_mode={self.action_mode!r} expects {_expected(self.action_mode, arms)}, but 'action' has "
                     f"{action_dim} dims (with {arms} arm(s) from observation.ee_pose)"
                 )
-            return self.action_mode
+            return self._checked_relative(self.action_mode)
         for mode in ("delta_xyz", "ee_quat", "ee_6d"):
             if fits[mode]:
-                return mode
+                return self._checked_relative(mode)
         raise FlowMatchActorInputError(
             f"3dfa predicts end-effector trajectories, but 'action' has {action_dim} dims, which is none of: "
             f"4 (Meta-World delta xyz + gripper), {8 * arms} ({arms} arm(s) x [xyz, quat wxyz, gripper]) or "
             f"{10 * arms} ({arms} arm(s) x [xyz, 6D rotation, gripper]). It looks like joint-space control; "
             "record the dataset with end-effector actions (ALOHA: aloha_3d control='ee')"
         )
+
+    def _checked_relative(self, mode: str) -> str:
+        if self.relative_positions and mode == "delta_xyz":
+            raise FlowMatchActorInputError(
+                "relative_positions=true applies to absolute end-effector actions (ee_quat / ee_6d); the 4-D "
+                "delta_xyz actions found here are relative already: leave relative_positions false"
+            )
+        return mode
 
     def validate_features(self) -> None:
         """Checks the inputs 3DFA needs and prunes ``input_features`` to exactly those."""

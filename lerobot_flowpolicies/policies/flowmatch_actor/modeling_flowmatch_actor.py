@@ -211,6 +211,9 @@ class FlowMatchActor3DModel(nn.Module):
         if self.mode == "delta_xyz":
             lo, hi = lo[:3], hi[:3]
             margin = self.config.delta_margin_fraction * (hi - lo).clamp_min(1e-3)
+        elif self.config.relative_positions:  # offsets from the end-effector: a fixed symmetric box
+            hi = torch.full((3,), self.config.relative_position_range)
+            lo, margin = -hi, torch.zeros(3)
         else:
             per = lo.numel() // self.num_arms
             lo = lo.view(self.num_arms, per)[:, :3].min(dim=0).values
@@ -236,15 +239,27 @@ class FlowMatchActor3DModel(nn.Module):
         return (x + 1) / 2 * (self.pos_max - self.pos_min) + self.pos_min
 
     # -- actions <-> internal trajectory ----------------------------------------------------------
-    def actions_to_trajectory(self, action: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, T, action_dim) -> normalised trajectory (B, T, arms, 3 [+6]) and gripper target in [0, 1]."""
+    def position_origin(self, ee_now: Tensor | None) -> Tensor | float:
+        """What positions are measured from: (B, 1, arms, 3) current end-effector points with
+        ``relative_positions``, else the world origin."""
+        if self.mode == "delta_xyz" or not self.config.relative_positions:
+            return 0.0
+        if ee_now is None:
+            raise ValueError("relative_positions=true needs the current end-effector position (ee_now)")
+        return ee_now[:, None]
+
+    def actions_to_trajectory(self, action: Tensor, ee_now: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(B, T, action_dim) -> normalised trajectory (B, T, arms, 3 [+6]) and gripper target in [0, 1].
+
+        ``ee_now`` (B, arms, 3): the current end-effector positions, needed with ``relative_positions``.
+        """
         lo, hi = self.gripper_lo_hi
         b, t, _ = action.shape
         per_arm = action.view(b, t, self.num_arms, -1)
+        pos = self.normalize_pos(per_arm[..., :3] - self.position_origin(ee_now))
         if self.mode == "delta_xyz":
-            traj = self.normalize_pos(per_arm[..., :3])
+            traj = pos
         else:
-            pos = self.normalize_pos(per_arm[..., :3])
             if self.mode == "ee_quat":
                 rot = quaternion_to_6d(per_arm[..., 3:7])
             else:  # re-orthonormalise a dataset's 6D
@@ -253,13 +268,13 @@ class FlowMatchActor3DModel(nn.Module):
         grip = ((per_arm[..., -1:] - lo) / (hi - lo)).clamp(0, 1)
         return traj, grip
 
-    def trajectory_to_actions(self, traj: Tensor, grip_logit: Tensor) -> Tensor:
+    def trajectory_to_actions(self, traj: Tensor, grip_logit: Tensor, ee_now: Tensor | None = None) -> Tensor:
         lo, hi = self.gripper_lo_hi
         grip = lo + torch.sigmoid(grip_logit) * (hi - lo)
         norm_pos = traj[..., :3]
         if self.config.clamp_to_workspace:  # never command beyond the demonstrated range + margin
             norm_pos = norm_pos.clamp(-1.0, 1.0)
-        pos = self.unnormalize_pos(norm_pos)
+        pos = self.unnormalize_pos(norm_pos) + self.position_origin(ee_now)
         if self.mode == "delta_xyz":
             parts = [pos]
         elif self.mode == "ee_quat":
@@ -274,7 +289,7 @@ class FlowMatchActor3DModel(nn.Module):
         pos = self.unnormalize_pos(traj[..., :3])
         if self.mode == "delta_xyz":
             return integrate_delta_positions(ee_now[:, 0], pos[:, :, 0], self.config.delta_action_scale)[:, :, None]
-        return pos
+        return pos + self.position_origin(ee_now)
 
     # -- observation encoding ---------------------------------------------------------------------
     def _calibration(self, batch: dict, cam: str, n: int, device) -> tuple[Tensor, Tensor]:
@@ -431,8 +446,8 @@ class FlowMatchActor3DModel(nn.Module):
         action = batch[keys.ACTION].float()
         if action.dim() == 2:
             action = action[:, None]
-        traj, grip_target = self.actions_to_trajectory(action)
         obs = self.encode_observation(batch)
+        traj, grip_target = self.actions_to_trajectory(action, obs["ee_now"])
         noise = torch.randn_like(traj)
         b = traj.shape[0]
         if self.config.noise_model == "rectified_flow":
@@ -494,7 +509,7 @@ class FlowMatchActor3DModel(nn.Module):
                 if self.use_rotation:
                     parts.append(self.rotation_scheduler.step(eps[..., 3:], step, z[..., 3:]).prev_sample)
                 z = torch.cat(parts, -1)
-        return self.trajectory_to_actions(z, grip)
+        return self.trajectory_to_actions(z, grip, obs["ee_now"])
 
 
 # ---------------------------------------------------------------------------------------------
