@@ -152,10 +152,12 @@ class RotaryAttentionLayer(nn.Module):
     """Post-norm attention + feed-forward block with optional AdaLN and 3D rotary positions."""
 
     def __init__(self, d_model: int, num_heads: int, dim_ff: int, dropout: float = 0.1,
-                 use_adaln: bool = True, is_self: bool = False):
+                 use_adaln: bool = True, is_self: bool = False, attention_dropout: float | None = None):
+        """``attention_dropout`` (None: ``dropout``) drops attention weights; on CPU any value > 0 sends
+        attention to PyTorch's unfused kernel, several times slower than the fused one."""
         super().__init__()
         self.is_self = is_self
-        self.attn = RotaryMultiheadAttention(d_model, num_heads, dropout)
+        self.attn = RotaryMultiheadAttention(d_model, num_heads, dropout if attention_dropout is None else attention_dropout)
         self.attn_dropout = nn.Dropout(dropout)
         self.attn_norm = nn.LayerNorm(d_model)
         self.attn_adaln = AdaLN(d_model) if use_adaln else None
@@ -187,11 +189,12 @@ class RotaryTransformer(nn.Module):
     """A stack of :class:`RotaryAttentionLayer` (self-attention when ``is_self``, else cross-attention)."""
 
     def __init__(self, num_layers: int, d_model: int, num_heads: int, dim_ff: int | None = None,
-                 dropout: float = 0.1, use_adaln: bool = True, is_self: bool = False):
+                 dropout: float = 0.1, use_adaln: bool = True, is_self: bool = False,
+                 attention_dropout: float | None = None):
         super().__init__()
         self.is_self = is_self
         self.layers = nn.ModuleList(
-            RotaryAttentionLayer(d_model, num_heads, dim_ff or d_model, dropout, use_adaln, is_self)
+            RotaryAttentionLayer(d_model, num_heads, dim_ff or d_model, dropout, use_adaln, is_self, attention_dropout)
             for _ in range(num_layers)
         )
 

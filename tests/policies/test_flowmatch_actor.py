@@ -404,6 +404,16 @@ def test_without_history_only_the_current_pose_conditions_the_actions():
     assert torch.equal(policy.select_action(obs), first)
 
 
+@pytest.mark.parametrize("attention_dropout,expected", [(None, 0.1), (0.0, 0.0)])
+def test_attention_dropout_defaults_to_dropout_and_leaves_the_residual_dropout_alone(attention_dropout, expected):
+    policy = FlowMatchActor3DPolicy(small_config(dropout=0.1, attention_dropout=attention_dropout),
+                                    dataset_stats=action_stats(4))
+    attention = [m.dropout for m in policy.modules() if isinstance(m, RotaryMultiheadAttention)]
+    residual = [m.p for m in policy.modules() if isinstance(m, torch.nn.Dropout)]
+    assert len(attention) == 4 and set(attention) == {expected}  # one layer each: proprio, cross, self, position
+    assert residual and set(residual) == {0.1}
+
+
 def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     cams = ("front", "wrist")
     policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
@@ -510,6 +520,8 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DPolicy(small_config(backbone="clip_rn50", use_group_norm=False))
     with pytest.raises(ValueError, match="noise_model"):
         FlowMatchActor3DConfig(noise_model="ddim")
+    with pytest.raises(ValueError, match=r"attention_dropout must be in \[0, 1\), got 1.5"):
+        FlowMatchActor3DConfig(attention_dropout=1.5)
     with pytest.raises(ValueError, match="relative_position_range must be > 0 metres, got 0"):
         FlowMatchActor3DConfig(relative_positions=True, relative_position_range=0)
     with pytest.raises(FlowMatchActorInputError, match="delta_xyz actions found here are relative already"):

@@ -143,6 +143,10 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     num_head_attn_layers: int = 2
     num_proprio_attn_layers: int = 3
     dropout: float = 0.1
+    # dropout of the attention weights; None = ``dropout`` (the authors'). On CPU any value > 0 forces
+    # PyTorch's unfused attention: a 3dfa_cpu training step (batch 16, one 120x160 camera, 2-core box)
+    # took 1.57 s with 0.1 and 1.28 s with 0.
+    attention_dropout: float | None = None
     rotary_base: float = 10000.0
     proprio_use_pose: bool = False
     use_language: bool = False
@@ -201,6 +205,10 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise ValueError(f"depth_unit must be one of {sorted(keys.DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
         if self.gripper_range is not None and (len(self.gripper_range) != 2 or self.gripper_range[0] >= self.gripper_range[1]):
             raise ValueError(f"gripper_range must be [low, high] with low < high, got {self.gripper_range}")
+        for name in ("dropout", "attention_dropout"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value < 1:
+                raise ValueError(f"{name} must be in [0, 1), got {value}")
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.drop_n_last_frames is None:

@@ -141,7 +141,8 @@ class FlowMatchActor3DModel(nn.Module):
         self.use_rotation = self.mode != "delta_xyz"
         self.cameras = config.camera_names()
         self.traj_dim = 3 + (6 if self.use_rotation else 0)
-        c, heads, drop = config.embedding_dim, config.num_attn_heads, config.dropout
+        c, heads = config.embedding_dim, config.num_attn_heads
+        dropouts = {"dropout": config.dropout, "attention_dropout": config.attention_dropout}
         self.dim = c
 
         self.backbone = ImageFeaturePyramid(
@@ -153,20 +154,20 @@ class FlowMatchActor3DModel(nn.Module):
         n_prop = config.n_obs_steps * self.num_arms
         self.proprio_queries = nn.Embedding(n_prop, c)
         self.proprio_pose = nn.Linear(7, c) if config.proprio_use_pose else None
-        self.proprio_attn = RotaryTransformer(config.num_proprio_attn_layers, c, heads, c, drop, use_adaln=False)
+        self.proprio_attn = RotaryTransformer(config.num_proprio_attn_layers, c, heads, c, use_adaln=False, **dropouts)
         self.proprio_mlp = nn.Sequential(nn.Linear(c * n_prop, c), nn.ReLU(), nn.Linear(c, c))
         self.time_mlp = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, c))
 
         self.traj_encoder = nn.Linear(self.traj_dim, c)
         self.arm_embed = nn.Embedding(self.num_arms, c) if self.num_arms > 1 else None
-        self.cross_attn = RotaryTransformer(config.num_cross_attn_layers, c, heads, c, drop, use_adaln=True)
-        self.self_attn = RotaryTransformer(config.num_self_attn_layers, c, heads, c, drop, use_adaln=True, is_self=True)
-        self.position_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, drop, use_adaln=True, is_self=True)
+        self.cross_attn = RotaryTransformer(config.num_cross_attn_layers, c, heads, c, **dropouts, use_adaln=True)
+        self.self_attn = RotaryTransformer(config.num_self_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
+        self.position_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
         self.position_proj = nn.Linear(c, c)
         self.position_head = _mlp(c, 3)
         self.gripper_head = _mlp(c, 1)
         if self.use_rotation:
-            self.rotation_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, drop, use_adaln=True, is_self=True)
+            self.rotation_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
             self.rotation_proj = nn.Linear(c, c)
             self.rotation_head = _mlp(c, 6)
 
