@@ -47,7 +47,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
       end-effector position (the authors' "relative" trajectories) instead of world points: the target then
       only moves with the scene relative to the gripper, which is what the 3D relative attention sees.
       Offsets are normalised by ``relative_position_range`` metres (the dataset stats hold absolute
-      positions, not offsets); tokens and outputs are still placed at the world points.
+      positions, not offsets); tokens and outputs are still placed at the world points. Measured on ALOHA
+      TransferCube (README): much worse than world positions, the arms drift off chunk after chunk.
       Joint-space actions (e.g. ALOHA's 14-D joints) are rejected: 3DFA attends in 3D from where the
       end-effector is going, so it needs end-effector trajectories (record ALOHA with ``control="ee"``).
 
