@@ -266,24 +266,16 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                     f"action_mode={self.action_mode!r} expects {_expected(self.action_mode, arms)}, but 'action' has "
                     f"{action_dim} dims (with {arms} arm(s) from observation.ee_pose)"
                 )
-            return self._checked_relative(self.action_mode)
+            return self.action_mode
         for mode in ("delta_xyz", "ee_quat", "ee_6d"):
             if fits[mode]:
-                return self._checked_relative(mode)
+                return mode
         raise FlowMatchActorInputError(
             f"3dfa predicts end-effector trajectories, but 'action' has {action_dim} dims, which is none of: "
             f"4 (Meta-World delta xyz + gripper), {8 * arms} ({arms} arm(s) x [xyz, quat wxyz, gripper]) or "
             f"{10 * arms} ({arms} arm(s) x [xyz, 6D rotation, gripper]). It looks like joint-space control; "
             "record the dataset with end-effector actions (ALOHA: aloha_3d control='ee')"
         )
-
-    def _checked_relative(self, mode: str) -> str:
-        if self.relative_positions and mode == "delta_xyz":
-            raise FlowMatchActorInputError(
-                "relative_positions=true applies to absolute end-effector actions (ee_quat / ee_6d); the 4-D "
-                "delta_xyz actions found here are relative already: leave relative_positions false"
-            )
-        return mode
 
     def validate_features(self) -> None:
         """Checks the inputs 3DFA needs and prunes ``input_features`` to exactly those."""
@@ -320,7 +312,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                     f"camera {cam!r} has no calibration: expected {calib[0]!r} (3x3) and {calib[1]!r} (4x4 "
                     "world-from-camera, OpenCV) in the dataset, or --policy.calibration_file (see common/calibration.py)"
                 )
-        self.resolved_action_mode()
+        if self.relative_positions and self.resolved_action_mode() == "delta_xyz":
+            raise FlowMatchActorInputError(
+                "relative_positions=true applies to absolute end-effector actions (ee_quat / ee_6d); the 4-D "
+                "delta_xyz actions found here are relative already: leave relative_positions false"
+            )
         self.input_features = {k: v for k, v in feats.items() if k in keep}
 
 

@@ -243,7 +243,7 @@ class FlowMatchActor3DModel(nn.Module):
     def position_origin(self, ee_now: Tensor | None) -> Tensor | float:
         """What positions are measured from: (B, 1, arms, 3) current end-effector points with
         ``relative_positions``, else the world origin."""
-        if self.mode == "delta_xyz" or not self.config.relative_positions:
+        if not self.config.relative_positions:  # never set with delta_xyz (validate_features rejects it)
             return 0.0
         if ee_now is None:
             raise ValueError("relative_positions=true needs the current end-effector position (ee_now)")
