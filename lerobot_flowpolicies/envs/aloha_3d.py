@@ -101,9 +101,11 @@ class Aloha3DEnv(gym.Env):
         visualization_width: int = 640,
         segmentation: bool = False,
         antialias: bool = False,
+        mocap_markers: bool = True,
     ):
         super().__init__()
         self.antialias = antialias
+        self.mocap_markers = mocap_markers
         self.spec_ = aloha_task_spec(task)
         self.task = self.spec_.name
         if control not in ALOHA_CONTROL_MODES:
@@ -162,6 +164,12 @@ class Aloha3DEnv(gym.Env):
         # gym-aloha's scene asks for 4x multisampling: 3x slower RGB on a software renderer for
         # barely visible edge smoothing at 240x320, so it is off unless asked for.
         model.vis.quality.offsamples = 4 if self.antialias else 0
+        if not self.mocap_markers:
+            # The ee scenes draw each mocap target as a red cross: a controller marker, not a scene object.
+            # It shows the last commanded pose (a copy of the previous action) and, in the wrist views, sits
+            # over the (also red) cube. Alpha 0 is how gym-aloha's own XML hides its helper sites.
+            mocap_sites = model.body_mocapid[model.site_bodyid] >= 0
+            model.site_rgba[mocap_sites, 3] = 0.0
         data = mujoco.MjData(model)
         self._model, self._data = model, data
         body = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731

@@ -163,6 +163,9 @@ class Aloha3DEnvConfig(Env3DConfig):
     visualization_height: int = 480
     visualization_width: int = 640
     antialias: bool = False
+    # false hides the red crosses the ee scenes draw at the mocap targets (see Aloha3DEnv); true keeps
+    # gym-aloha's rendering, which every dataset recorded before this option has.
+    mocap_markers: bool = True
 
     state_dim: int = 14
     action_dim: int = 14
@@ -186,6 +189,7 @@ class Aloha3DEnvConfig(Env3DConfig):
             **self._common_gym_kwargs(),
             "control": self.control,
             "antialias": self.antialias,
+            "mocap_markers": self.mocap_markers,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

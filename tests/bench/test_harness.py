@@ -149,6 +149,29 @@ def test_variant_presets_differ_from_their_base_only_where_they_say():
         assert c.variant is not None and c.train_overrides == b.train_overrides
 
 
+def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
+    """A typo in a protocol would otherwise surface only when its recording or training starts."""
+    from dataclasses import make_dataclass
+
+    import draccus
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_flowpolicies.bench.cli import _parse
+
+    env_only = make_dataclass("EnvOnly", [("env", EnvConfig)])  # a real type: this module defers annotations
+    protocols = sorted((REPO_ROOT / "configs" / "protocols").glob("*.json"))
+    assert len(protocols) >= 6
+    for path in protocols:
+        cfg = _parse(RunConfig, [f"--config_path={path}"])
+        env = draccus.parse(config_class=env_only, args=[f"--env.type={cfg.env}", *cfg.env_args]).env
+        assert env.type == cfg.env, path.name
+        for policy in cfg.policies:
+            resolve_preset(policy)
+        if path.stem == "cpu-aloha-ee-wrist":
+            assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
+            assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
+
+
 def test_select_input_features_drops_depth_and_is_channel_first():
     feats = {
         "observation.state": {"dtype": "float32", "shape": [4], "names": None},

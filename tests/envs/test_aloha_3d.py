@@ -92,6 +92,26 @@ def test_ee_control_tracks_a_target():
         assert obs["ee_pose"][8 * arm + 7] > 0.8  # opened
 
 
+@pytest.mark.parametrize("markers", [True, False])
+def test_mocap_markers_option_decides_whether_the_targets_are_drawn(markers):
+    """Moving only the mocap targets (no physics step) changes the wrist view exactly when markers are drawn."""
+    import mujoco
+
+    env = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", cameras=["right_wrist"], mocap_markers=markers,
+                           **SMALL).make_single_env()
+    obs, _ = env.reset(seed=0)
+    before = obs["pixels"]["right_wrist"].copy()
+    np.testing.assert_array_equal(env._rig.render(env.data)["right_wrist"].rgb, before)  # re-rendering is exact
+    env.data.mocap_pos[:] += [0.0, 0.0, 0.03]
+    mujoco.mj_forward(env.model, env.data)
+    after = env._rig.render(env.data)["right_wrist"].rgb
+    changed = int((np.abs(after.astype(int) - before.astype(int)).max(axis=-1) > 0).sum())
+    if markers:
+        assert changed > 20  # the red cross 13 cm ahead of the gripper moved in the view
+    else:
+        assert changed == 0
+
+
 def test_bad_action_shape_and_unknown_task_messages(joint_env):
     joint_env.reset(seed=0)
     with pytest.raises(ValueError, match=r"control='joint' expects a \(14,\) action"):

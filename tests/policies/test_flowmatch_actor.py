@@ -534,8 +534,9 @@ def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     schedules, history = {}, {}
-    relative = {}
-    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative"):
+    relative, dropouts = {}, {}
+    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative",
+                 "3dfa_cpu_nodropout"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
@@ -544,8 +545,11 @@ def test_cpu_presets_are_valid_configs():
         schedules[name] = cfg.get_scheduler_preset()
         history[name] = cfg.observation_delta_indices
         relative[name] = cfg.relative_positions
+        dropouts[name] = (cfg.dropout, cfg.attention_dropout)
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert [n for n, r in relative.items() if r] == ["3dfa_cpu_relative"]
+    # attention_dropout None follows dropout (test_attention_dropout_defaults_to_dropout_and_leaves_...)
+    assert dropouts["3dfa_cpu_nodropout"] == (0.0, None) and dropouts["3dfa_cpu"] == (0.1, None)
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 
