@@ -119,3 +119,36 @@ def test_cuda_matches_cpu():
     pts_cpu, _ = g.depth_to_world_points(depth, K, torch.eye(4))
     pts_gpu, _ = g.depth_to_world_points(depth.cuda(), K.cuda(), torch.eye(4).cuda())
     torch.testing.assert_close(pts_gpu.cpu(), pts_cpu)
+
+
+def test_zoom_rgbd_intrinsics_hand_computed():
+    # 6 x 8 image: centre c = ((8 - 1) / 2, (6 - 1) / 2) = (3.5, 2.5); zoom 2
+    k = torch.tensor([[[100.0, 0.0, 4.0], [0.0, 90.0, 2.0], [0.0, 0.0, 1.0]]])
+    _, _, k2 = g.zoom_rgbd(torch.rand(1, 3, 6, 8), torch.ones(1, 1, 6, 8), k, torch.tensor([2.0]))
+    # fx' = 2 * 100, cx' = 2 * (4 - 3.5) + 3.5 = 4.5; fy' = 2 * 90, cy' = 2 * (2 - 2.5) + 2.5 = 1.5
+    expected = torch.tensor([[[200.0, 0.0, 4.5], [0.0, 180.0, 1.5], [0.0, 0.0, 1.0]]])
+    torch.testing.assert_close(k2, expected)
+
+
+def test_zoomed_out_rgbd_keeps_each_pixels_world_point_and_has_no_depth_past_the_original_view():
+    # 5 x 9 image, centre (4, 2); zoom 0.5: output pixel (v, u) reads input (2v - 2, 2u - 4), exactly on a pixel
+    torch.manual_seed(0)
+    depth = 1.0 + torch.rand(1, 1, 5, 9)
+    rgb = torch.rand(1, 3, 5, 9)
+    k = torch.tensor([[[7.0, 0.0, 4.3], [0.0, 6.0, 1.8], [0.0, 0.0, 1.0]]])
+    rgb2, depth2, k2 = g.zoom_rgbd(rgb, depth, k, torch.tensor([0.5]))
+    inside = torch.zeros(5, 9, dtype=torch.bool)
+    inside[1:4, 2:7] = True  # 2v - 2 in [0, 4] and 2u - 4 in [0, 8]
+    assert (depth2[0, 0] > 0).equal(inside)
+    torch.testing.assert_close(depth2[0, 0, 1:4, 2:7], depth[0, 0, 0:5:2, 0:9:2])
+    torch.testing.assert_close(rgb2[0, :, 1:4, 2:7], rgb[0, :, 0:5:2, 0:9:2])
+    before = g.depth_to_camera_points(depth[:, 0], k)[0, 0:5:2, 0:9:2]
+    after = g.depth_to_camera_points(depth2[:, 0], k2)[0, 1:4, 2:7]
+    torch.testing.assert_close(after, before)
+
+
+def test_zoom_by_one_changes_nothing():
+    rgb, depth = torch.rand(2, 3, 6, 8), 1.0 + torch.rand(2, 1, 6, 8)
+    k = K.expand(2, 3, 3)
+    rgb2, depth2, k2 = g.zoom_rgbd(rgb, depth, k, torch.ones(2))
+    torch.testing.assert_close((rgb2, depth2, k2), (rgb, depth, k))

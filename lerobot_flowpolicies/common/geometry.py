@@ -80,6 +80,36 @@ def depth_to_world_points(
     return world, valid
 
 
+def zoom_rgbd(rgb: Tensor, depth: Tensor, intrinsics: Tensor, scale: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Zoom RGB (B, C, H, W) and depth (B, 1, h, w) about the image centre by ``scale`` (B,) (> 1 magnifies).
+
+    The result is what a camera with s times the focal length would see, so the intrinsics change
+    with it: fx' = s fx, cx' = s (cx - c) + c with c = (w - 1) / 2 (the same for y), and the
+    zoomed depth still unprojects to the world points it came from. Depth is resampled
+    nearest, so no point is invented between two surfaces; where a zoomed-out view reaches past
+    the original image its depth is 0 (invalid) and its RGB is the reflection (as kornia's).
+    """
+    inv = 1.0 / scale.to(rgb.dtype)
+    theta = torch.zeros(scale.shape[0], 2, 3, dtype=rgb.dtype, device=rgb.device)
+    theta[:, 0, 0] = inv
+    theta[:, 1, 1] = inv
+
+    def warp(x: Tensor, mode: str, padding: str) -> Tensor:
+        grid = torch.nn.functional.affine_grid(theta.to(x.dtype), list(x.shape), align_corners=False)
+        return torch.nn.functional.grid_sample(x, grid, mode=mode, padding_mode=padding, align_corners=False)
+
+    zoomed_rgb = warp(rgb, "bilinear", "reflection")
+    zoomed_depth = warp(depth, "nearest", "zeros")
+    height, width = depth.shape[-2:]
+    s = scale.to(intrinsics.dtype)
+    k = intrinsics.clone()
+    for row, centre in ((0, (width - 1) / 2), (1, (height - 1) / 2)):
+        k[..., row, row] = intrinsics[..., row, row] * s
+        k[..., row, 2] = (intrinsics[..., row, 2] - centre) * s + centre
+    k[..., 0, 1] = intrinsics[..., 0, 1] * s
+    return zoomed_rgb, zoomed_depth, k
+
+
 def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
     """Project world points (..., P, 3) to pixels (..., P, 2) (u, v) and camera depth (..., P)."""
     camera_from_world = torch.linalg.inv(extrinsics)

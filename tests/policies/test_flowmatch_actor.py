@@ -201,6 +201,31 @@ def test_depth_pooled_to_feature_grid_lifts_to_the_patch_centre():
     assert grid[0, 0, 0, 0] == 0 and torch.isclose(grid[0, 0, 1, 1], torch.tensor(2.0))
 
 
+def test_zoom_augmentation_moves_the_tokens_in_training_only_and_keeps_them_on_the_scene():
+    """A fronto-parallel plane at 2 m seen zoomed 1.25x: the tokens are where a 1.25x longer lens puts them."""
+    batch = synthetic_batch(("front",), b=1)
+    batch[keys.depth_key("front")] = torch.full_like(batch[keys.depth_key("front")], 2.0)
+    policy = FlowMatchActor3DPolicy(small_config(augment_zoom_range=[1.25, 1.25], augment_prob=1.0))
+    plain = FlowMatchActor3DPolicy(small_config(augment_zoom_range=None))
+    plain.load_state_dict(policy.state_dict())
+    model = policy.model
+    # 32 px, K fx 32, cx 16, centre 15.5: fx' = 40, cx' = 1.25 * 0.5 + 15.5 = 16.125; the 4x4 cells centre
+    # on pixels 3.5, 11.5, 19.5, 27.5
+    centres = torch.tensor([3.5, 11.5, 19.5, 27.5])
+    model.train()
+    tokens, points, valid = model.encode_scene(batch)
+    assert valid.all()
+    torch.testing.assert_close(points[0, :4, 0], (centres - 16.125) / 40 * 2)
+    torch.testing.assert_close(points[0, ::4, 1], (centres - 16.125) / 40 * 2)
+    model.eval()
+    eval_tokens, eval_points, _ = model.encode_scene(batch)
+    torch.testing.assert_close(eval_points[0, :4, 0], (centres - 16) / 32 * 2)
+    plain.model.train()
+    plain_tokens, plain_points, _ = plain.model.encode_scene(batch)
+    torch.testing.assert_close((plain_tokens, plain_points), (eval_tokens, eval_points))
+    assert not torch.allclose(tokens, eval_tokens)  # the RGB is zoomed too
+
+
 # ---------------------------------------------------------------------------------------------
 # actions
 # ---------------------------------------------------------------------------------------------
@@ -526,6 +551,10 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DConfig(relative_positions=True, relative_position_range=0)
     with pytest.raises(FlowMatchActorInputError, match="delta_xyz actions found here are relative already"):
         FlowMatchActor3DPolicy(small_config(relative_positions=True))
+    with pytest.raises(ValueError, match=r"augment_zoom_range must be \[low, high\] with 0 < low <= high, got \[1.2, 0.8\]"):
+        FlowMatchActor3DConfig(augment_zoom_range=[1.2, 0.8])
+    with pytest.raises(ValueError, match=r"augment_prob must be in \[0, 1\], got 2"):
+        FlowMatchActor3DConfig(augment_prob=2)
     with pytest.raises(RuntimeError, match="normaliser is unset"):
         FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
 
@@ -534,9 +563,9 @@ def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     schedules, history = {}, {}
-    relative, dropouts = {}, {}
+    relative, dropouts, zooms = {}, {}, {}
     for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative",
-                 "3dfa_cpu_nodropout"):
+                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
@@ -546,10 +575,13 @@ def test_cpu_presets_are_valid_configs():
         history[name] = cfg.observation_delta_indices
         relative[name] = cfg.relative_positions
         dropouts[name] = (cfg.dropout, cfg.attention_dropout)
+        zooms[name] = cfg.augment_zoom_range
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert [n for n, r in relative.items() if r] == ["3dfa_cpu_relative"]
     # attention_dropout None follows dropout (test_attention_dropout_defaults_to_dropout_and_leaves_...)
     assert dropouts["3dfa_cpu_nodropout"] == (0.0, None) and dropouts["3dfa_cpu"] == (0.1, None)
+    # the README's 3dfa_cpu rows were trained without augmentation; only the zoom preset has it
+    assert {n: z for n, z in zooms.items() if z is not None} == {"3dfa_cpu_zoom": [0.75, 1.25]}
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 

@@ -87,7 +87,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
       - LeRobot gives every ``observation.*`` key the same history; ``observation_history_keys`` narrows it to
         the end-effector pose (the plugin's patch of ``resolve_delta_timestamps``, common/lerobot_patches.py), so
         training reads one RGB-D frame per camera, the one that is encoded, as at inference.
-      - No image/point augmentation (the authors use random affine + resized crops).
+      - Augmentation zooms each camera's RGB-D about its centre and changes its intrinsics with it
+        (``augment_zoom_range``, the authors' random affine scale 0.75-1.25 with p 0.8), so a token's 3D point
+        is the one its depth and the new intrinsics give; the authors warp an RGB + point map instead, and
+        also apply a resized crop with p 0.1 (scale 0.95-1.05), left out here. Depth is resampled nearest
+        and the border a zoomed-out view adds has no depth, so its tokens are masked (the authors reflect it).
     """
 
     # Observation history (nhist) and action chunking.
@@ -135,6 +139,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     scene_sampling: str = "density"  # "density" (keep the sparsest 1/factor in feature space) or "fps"
     scene_sampling_factor: int = 4
     density_knn: int = 8
+    # Training-time augmentation: each camera's RGB-D is zoomed about its centre by a factor drawn from
+    # this range, with probability augment_prob, its intrinsics changing with it (common/geometry.py
+    # zoom_rgbd). null turns it off.
+    augment_zoom_range: list[float] | None = field(default_factory=lambda: [0.75, 1.25])
+    augment_prob: float = 0.8
 
     # Denoising transformer.
     embedding_dim: int = 120
@@ -210,6 +219,12 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             value = getattr(self, name)
             if value is not None and not 0 <= value < 1:
                 raise ValueError(f"{name} must be in [0, 1), got {value}")
+        if self.augment_zoom_range is not None:
+            zoom = self.augment_zoom_range
+            if len(zoom) != 2 or not 0 < zoom[0] <= zoom[1]:
+                raise ValueError(f"augment_zoom_range must be [low, high] with 0 < low <= high, got {zoom}")
+        if not 0 <= self.augment_prob <= 1:
+            raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.drop_n_last_frames is None:

@@ -325,6 +325,8 @@ class FlowMatchActor3DModel(nn.Module):
             if depth.dim() != 4 or depth.shape[1] != 1:
                 raise FlowMatchActorInputError(f"{depth_k}: expected (B, 1, H, W) metres, got {tuple(depth.shape)}")
             k, e = self._calibration(batch, cam, rgb.shape[0], rgb.device)
+            if self.training and self.config.augment_zoom_range is not None:
+                rgb, depth, k = self.random_zoom(rgb, depth, k)
             if self.config.resize_shape:
                 rgb = F.interpolate(rgb, size=tuple(self.config.resize_shape), mode="bilinear", antialias=True, align_corners=False)
             rgbs.append(rgb)
@@ -356,6 +358,14 @@ class FlowMatchActor3DModel(nn.Module):
                 f"{self.config.scene_bounds_min}..{self.config.scene_bounds_max})"
             )
         return tokens, points, valid
+
+    def random_zoom(self, rgb: Tensor, depth: Tensor, k: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The authors' scale augmentation, one factor per sample, as a zoom that keeps the geometry exact."""
+        b = rgb.shape[0]
+        low, high = self.config.augment_zoom_range
+        scale = torch.empty(b, device=rgb.device).uniform_(low, high)
+        scale = torch.where(torch.rand(b, device=rgb.device) < self.config.augment_prob, scale, torch.ones_like(scale))
+        return geometry.zoom_rgbd(rgb, depth, k.expand(b, 3, 3), scale)
 
     def sample_scene(self, tokens: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         n_keep = max(1, tokens.shape[1] // self.config.scene_sampling_factor)
