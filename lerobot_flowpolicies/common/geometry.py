@@ -101,13 +101,15 @@ def zoom_rgbd(rgb: Tensor, depth: Tensor, intrinsics: Tensor, scale: Tensor) -> 
     zoomed_rgb = warp(rgb, "bilinear", "reflection")
     zoomed_depth = warp(depth, "nearest", "zeros")
     height, width = depth.shape[-2:]
+    # K' = Z K: scale about the pixel centre c, Z = [[s, 0, (1 - s) cx_c], [0, s, (1 - s) cy_c], [0, 0, 1]].
     s = scale.to(intrinsics.dtype)
-    k = intrinsics.clone()
-    for row, centre in ((0, (width - 1) / 2), (1, (height - 1) / 2)):
-        k[..., row, row] = intrinsics[..., row, row] * s
-        k[..., row, 2] = (intrinsics[..., row, 2] - centre) * s + centre
-    k[..., 0, 1] = intrinsics[..., 0, 1] * s
-    return zoomed_rgb, zoomed_depth, k
+    zoom = torch.zeros(*s.shape, 3, 3, dtype=intrinsics.dtype, device=intrinsics.device)
+    zoom[:, 0, 0] = zoom[:, 1, 1] = s
+    zoom[:, 0, 2] = (1 - s) * (width - 1) / 2
+    zoom[:, 1, 2] = (1 - s) * (height - 1) / 2
+    zoom[:, 2, 2] = 1
+    zoom = zoom.view(s.shape[0], *([1] * (intrinsics.dim() - 3)), 3, 3)
+    return zoomed_rgb, zoomed_depth, zoom @ intrinsics
 
 
 def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
