@@ -102,10 +102,12 @@ class Aloha3DEnv(gym.Env):
         segmentation: bool = False,
         antialias: bool = False,
         mocap_markers: bool = True,
+        top_fovy: float | None = None,
     ):
         super().__init__()
         self.antialias = antialias
         self.mocap_markers = mocap_markers
+        self.top_fovy = top_fovy
         self.spec_ = aloha_task_spec(task)
         self.task = self.spec_.name
         if control not in ALOHA_CONTROL_MODES:
@@ -170,6 +172,8 @@ class Aloha3DEnv(gym.Env):
             # over the (also red) cube. Alpha 0 is how gym-aloha's own XML hides its helper sites.
             mocap_sites = model.body_mocapid[model.site_bodyid] >= 0
             model.site_rgba[mocap_sites, 3] = 0.0
+        if self.top_fovy is not None:  # the rig derives the intrinsics from cam_fovy, so calibration follows
+            model.cam_fovy[model.camera("top").id] = self.top_fovy
         data = mujoco.MjData(model)
         self._model, self._data = model, data
         body = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731

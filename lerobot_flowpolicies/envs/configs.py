@@ -166,6 +166,10 @@ class Aloha3DEnvConfig(Env3DConfig):
     # false hides the red crosses the ee scenes draw at the mocap targets (see Aloha3DEnv); true keeps
     # gym-aloha's rendering, which every dataset recorded before this option has.
     mocap_markers: bool = True
+    # Vertical field of view of the top camera in degrees; null keeps gym-aloha's 78. Every ALOHA motion
+    # happens in a ~0.4 x 0.25 m patch under it, so a narrower view magnifies the cube at the same pixel
+    # count (40 -> ~2.2x: the 4 cm cube spans ~8 px instead of ~4 at 120x160).
+    top_fovy: float | None = None
 
     state_dim: int = 14
     action_dim: int = 14
@@ -180,6 +184,8 @@ class Aloha3DEnvConfig(Env3DConfig):
         unknown = [c for c in self.cameras if c not in ALOHA_CAMERAS]
         if unknown or not self.cameras:
             raise ValueError(f"aloha_3d --env.cameras: unknown or empty {unknown or self.cameras}; choose from {ALOHA_CAMERAS}")
+        if self.top_fovy is not None and not 0 < self.top_fovy < 180:
+            raise ValueError(f"aloha_3d --env.top_fovy: expected degrees in (0, 180) or null, got {self.top_fovy}")
         self.action_dim = 14 if self.control == "joint" else 16
         self._build_features()
 
@@ -190,6 +196,7 @@ class Aloha3DEnvConfig(Env3DConfig):
             "control": self.control,
             "antialias": self.antialias,
             "mocap_markers": self.mocap_markers,
+            "top_fovy": self.top_fovy,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

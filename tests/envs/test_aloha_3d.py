@@ -112,6 +112,29 @@ def test_mocap_markers_option_decides_whether_the_targets_are_drawn(markers):
         assert changed == 0
 
 
+def test_top_fovy_magnifies_the_cube_and_calibration_follows():
+    """A narrower top view draws the cube larger; its pixels still lift to the cube's true top face."""
+    sizes = {}
+    for fovy in (None, 40.0):
+        env = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", image_height=120, image_width=160,
+                               mocap_markers=False, top_fovy=fovy).make_single_env()
+        obs, _ = env.reset(seed=0)
+        rgb, depth, k, ext = obs["pixels"]["top"], obs["depth.top"][..., 0], obs["intrinsics.top"], obs["extrinsics.top"]
+        red = (rgb[..., 0] > 150) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60)
+        v, u = np.nonzero(red)
+        z = depth[v, u]
+        cam = np.stack([(u - k[0, 2]) * z / k[0, 0], (v - k[1, 2]) * z / k[1, 1], z, np.ones_like(z)], axis=1)
+        world = (cam @ ext.T)[:, :3]
+        cube = env.data.qpos[env._obj_joints[0] : env._obj_joints[0] + 3]
+        np.testing.assert_allclose(world[:, :2].mean(axis=0), cube[:2], atol=0.006)  # within a 4 cm face
+        np.testing.assert_allclose(world[:, 2], cube[2] + 0.02, atol=1e-3)  # the top face
+        expected_f = 60.0 / np.tan(np.deg2rad(fovy or 78.0) / 2)
+        assert k[0, 0] == pytest.approx(expected_f, rel=1e-5)
+        sizes[fovy] = int(red.sum())
+    # linear magnification tan(39 deg) / tan(20 deg) = 2.22, so ~4.9x the pixels
+    assert 3.5 * sizes[None] < sizes[40.0] < 6.5 * sizes[None], sizes
+
+
 def test_bad_action_shape_and_unknown_task_messages(joint_env):
     joint_env.reset(seed=0)
     with pytest.raises(ValueError, match=r"control='joint' expects a \(14,\) action"):
@@ -126,6 +149,8 @@ def test_bad_action_shape_and_unknown_task_messages(joint_env):
         Aloha3DEnvConfig(control="velocity")
     with pytest.raises(ValueError, match="unknown or empty"):
         Aloha3DEnvConfig(cameras=["wrist"])
+    with pytest.raises(ValueError, match=r"top_fovy: expected degrees in \(0, 180\) or null, got 0"):
+        Aloha3DEnvConfig(top_fovy=0)
 
 
 def test_config_features_and_vector_env():
