@@ -41,8 +41,9 @@ def protocol_config(control: str, workers: int):
     import draccus
 
     from lerobot_flowpolicies.bench.configs import RunConfig
+    from lerobot_flowpolicies.bench.extends import resolved_protocol_file
 
-    with open(PROTOCOLS[control]) as f:
+    with resolved_protocol_file(str(PROTOCOLS[control])) as path, open(path) as f:
         cfg = draccus.load(RunConfig, f)
     cfg.record_workers = workers
     return cfg

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from lerobot_flowpolicies.bench.configs import FlowErrorConfig, LatencyConfig, QuickstartConfig, ReportConfig, RunConfig
+from lerobot_flowpolicies.bench.extends import resolved_protocol_file
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
 
 SUBCOMMANDS = ("run", "report", "latency", "flow-error", "quickstart", "flags", "machine")
@@ -39,7 +40,8 @@ def _parse(cls, args: list[str]):
             rest.append(a)
     if config_path and not Path(config_path).exists() and (REPO_ROOT / config_path).exists():
         config_path = str(REPO_ROOT / config_path)
-    return draccus.parse(config_class=cls, config_path=config_path, args=rest)
+    with resolved_protocol_file(config_path) as path:
+        return draccus.parse(config_class=cls, config_path=path, args=rest)
 
 
 def _readme_for(results_dir: Path) -> Path | None:

@@ -1,7 +1,8 @@
 """Draccus configs of the `flowpolicies-bench` subcommands.
 
 A protocol file (configs/protocols/*.json or .yaml) is simply a serialised ``RunConfig``: load it
-with ``--config_path=...`` and override any field on the command line, LeRobot-style.
+with ``--config_path=...`` and override any field on the command line, LeRobot-style. A JSON
+protocol may ``extends`` another one in its folder (see ``bench/extends.py``).
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lerobot_flowpolicies.bench.extends import read_extending_json
 from lerobot_flowpolicies.bench.machine import REPO_ROOT, repo_relative
 
 PRESET_DIR = REPO_ROOT / "configs" / "policies"
@@ -82,38 +83,8 @@ def resolve_preset(spec: str, preset_dir: Path = PRESET_DIR) -> PolicyPreset:
     return load_preset_file(path, spec)
 
 
-def _read_preset(path: Path, chain: tuple[Path, ...] = ()) -> dict:
-    """The preset's JSON object with its ``extends`` chain merged in (parent first, then this file)."""
-    path = Path(path).resolve()
-    if path in chain:
-        names = " -> ".join(p.stem for p in (*chain, path))
-        raise ValueError(f"policy preset {chain[0]}: 'extends' loops ({names})")
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"policy preset {path}: not valid JSON ({e})") from e
-    if not isinstance(raw, dict):
-        raise ValueError(f"policy preset {path}: expected a JSON object of --policy.<field> overrides, found {type(raw).__name__}")
-    parent_name = raw.get("extends")
-    if parent_name is None:
-        return raw
-    parent_path = path.parent / f"{parent_name}.json"
-    if not isinstance(parent_name, str) or not parent_path.exists():
-        available = sorted(p.stem for p in path.parent.glob("*.json"))
-        raise FileNotFoundError(
-            f"policy preset {path}: 'extends' must name a preset in {path.parent}, found {parent_name!r}; "
-            f"available presets: {available}"
-        )
-    merged = {k: v for k, v in _read_preset(parent_path, (*chain, path)).items() if not k.startswith("_")}
-    train = {**(merged.get("train") or {}), **(raw.get("train") or {})}
-    merged.update(raw)
-    if train:
-        merged["train"] = train
-    return merged
-
-
 def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
-    raw = _read_preset(Path(path))
+    raw = read_extending_json(Path(path), "policy preset")
     policy_type = raw.get("policy_type", raw.get("type")) or Path(path).stem.split("_")[0]
     train = raw.get("train", {}) or {}
     if not isinstance(train, dict):

@@ -134,7 +134,7 @@ def test_preset_extends_merges_parent_then_child(tmp_path):
     with pytest.raises(ValueError, match="'extends' loops"):
         load_preset_file(tmp_path / "h3dp_a.json")
     (tmp_path / "h3dp_orphan.json").write_text(json.dumps({"extends": "h3dp_missing"}))
-    with pytest.raises(FileNotFoundError, match="'extends' must name a preset.*found 'h3dp_missing'"):
+    with pytest.raises(FileNotFoundError, match="'extends' must name a policy preset.*found 'h3dp_missing'"):
         load_preset_file(tmp_path / "h3dp_orphan.json")
 
 
@@ -147,6 +147,29 @@ def test_variant_presets_differ_from_their_base_only_where_they_say():
         changed = {k for k in c.policy_overrides if c.policy_overrides[k] != b.policy_overrides.get(k)}
         assert changed and changed <= set(own), (child, changed)
         assert c.variant is not None and c.train_overrides == b.train_overrides
+
+
+def test_protocol_extends_overrides_the_parent_and_rejects_loops(tmp_path):
+    from lerobot_flowpolicies.bench.cli import _parse
+
+    (tmp_path / "base.json").write_text(json.dumps(
+        {"name": "base", "env": "aloha_3d", "tasks": ["AlohaTransferCube-v0", "AlohaInsertion-v0"], "n_demos": 50,
+         "env_args": ["--env.control=ee"], "train_wall_s": 7200}))
+    (tmp_path / "child.json").write_text(json.dumps(
+        {"extends": "base", "_comment": "only what changes", "name": "child", "tasks": ["AlohaTransferCube-v0"],
+         "env_args": ["--env.control=ee", "--env.top_fovy=40"]}))
+    cfg = _parse(RunConfig, [f"--config_path={tmp_path / 'child.json'}", "--n_demos=3"])
+    assert cfg.name == "child" and cfg.env == "aloha_3d" and cfg.train_wall_s == 7200  # inherited
+    assert cfg.tasks == ["AlohaTransferCube-v0"]  # lists are replaced, not appended
+    assert cfg.env_args == ["--env.control=ee", "--env.top_fovy=40"]
+    assert cfg.n_demos == 3  # the command line still wins
+    (tmp_path / "a.json").write_text(json.dumps({"extends": "b", "name": "a"}))
+    (tmp_path / "b.json").write_text(json.dumps({"extends": "a", "name": "b"}))
+    with pytest.raises(ValueError, match=r"protocol .*a\.json: 'extends' loops \(a -> b -> a\)"):
+        _parse(RunConfig, [f"--config_path={tmp_path / 'a.json'}"])
+    (tmp_path / "orphan.json").write_text(json.dumps({"extends": "cpu-nowhere"}))
+    with pytest.raises(FileNotFoundError, match=r"'extends' must name a protocol in .*found 'cpu-nowhere'; available: \["):
+        _parse(RunConfig, [f"--config_path={tmp_path / 'orphan.json'}"])
 
 
 def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
@@ -170,6 +193,8 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
+        if path.stem == "cpu-aloha-ee-topzoom":  # inherits everything else through cpu-aloha-ee-nomarkers
+            assert env.top_fovy == 40 and env.mocap_markers is False and cfg.n_demos == 50 and cfg.train_wall_s == 7200
 
 
 def test_select_input_features_drops_depth_and_is_channel_first():
