@@ -32,8 +32,10 @@ class RotaryPositionEncoding3D(nn.Module):
     gather and two multiplies (`rotate`), the hot path of every attention layer.
     """
 
-    def __init__(self, d_model: int, num_heads: int, base: float = 10000.0):
+    def __init__(self, d_model: int, num_heads: int, base: float = 10000.0, max_frequency: float = 1.0):
         super().__init__()
+        if max_frequency <= 0:
+            raise ValueError(f"max_frequency must be > 0 radians per metre, got {max_frequency}")
         if d_model % num_heads:
             raise ValueError(f"d_model={d_model} must be divisible by num_heads={num_heads}")
         head_dim = d_model // num_heads
@@ -45,7 +47,9 @@ class RotaryPositionEncoding3D(nn.Module):
         n_xy = n_pairs // 3
         counts = (n_xy, n_xy, n_pairs - 2 * n_xy)
         axis = torch.cat([torch.full((c,), a, dtype=torch.long) for a, c in enumerate(counts)])
-        freq = torch.cat([base ** (-torch.arange(c, dtype=torch.float32) / max(c, 1)) for c in counts])
+        # per axis max_frequency * base^(-j/n): 1 rad/m at the top is the authors' (a 1 cm offset turns a
+        # pair by 0.01 rad); a higher top frequency lets attention tell apart points a few cm apart
+        freq = torch.cat([max_frequency * base ** (-torch.arange(c, dtype=torch.float32) / max(c, 1)) for c in counts])
         # channel indices of the two members of each pair (within-head, adjacent)
         head = torch.arange(n_pairs) // pairs_per_head
         local = torch.arange(n_pairs) % pairs_per_head

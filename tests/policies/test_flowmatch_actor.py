@@ -141,6 +141,19 @@ def test_rotary_code_hand_built_for_an_odd_head_dim():
     assert torch.allclose(sin[0, 0], torch.tensor(sign) * torch.sin(torch.tensor(ang)), atol=1e-6)
 
 
+def test_rotary_max_frequency_scales_every_angle():
+    """max_frequency 30: the same layout as above, every angle 30x (1 cm on x turns the top pair 0.3 rad)."""
+    rope = RotaryPositionEncoding3D(10, 2, base=100.0, max_frequency=30.0)
+    cos, sin = rope(torch.tensor([[[0.01, 2.0, -1.0]]]))
+    ang = 30.0 * torch.tensor([0.01, 0.01, 2.0, 2.0, 0.0, -1.0, -1.0, -0.1, -0.1, 0.0])
+    sign = torch.tensor([-1.0, 1, -1, 1, 0, -1, 1, -1, 1, 0])
+    assert math.isclose(float(ang[0]), 0.3, abs_tol=1e-6)
+    assert torch.allclose(cos[0, 0], torch.cos(ang), atol=1e-5)
+    assert torch.allclose(sin[0, 0], sign * torch.sin(ang), atol=1e-5)
+    with pytest.raises(ValueError, match="max_frequency must be > 0 radians per metre, got 0"):
+        RotaryPositionEncoding3D(10, 2, max_frequency=0)
+
+
 def test_self_attention_stack_with_num_outputs_equals_slicing_the_full_output():
     """The heads keep only the trajectory tokens: skipping the rest in the last layer changes nothing."""
     from lerobot_flowpolicies.common.rotary3d import RotaryTransformer
@@ -555,6 +568,8 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DConfig(augment_zoom_range=[1.2, 0.8])
     with pytest.raises(ValueError, match=r"augment_prob must be in \[0, 1\], got 2"):
         FlowMatchActor3DConfig(augment_prob=2)
+    with pytest.raises(ValueError, match="rotary_max_frequency must be > 0 radians per metre, got -1"):
+        FlowMatchActor3DConfig(rotary_max_frequency=-1.0)
     with pytest.raises(RuntimeError, match="normaliser is unset"):
         FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
 

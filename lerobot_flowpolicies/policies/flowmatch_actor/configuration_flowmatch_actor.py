@@ -158,6 +158,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     # took 1.57 s with 0.1 and 1.28 s with 0.
     attention_dropout: float | None = None
     rotary_base: float = 10000.0
+    # Highest rotary frequency, radians per metre (1.0 = the authors'). The frequencies per axis run
+    # geometrically from it down by rotary_base.
+    rotary_max_frequency: float = 1.0
     proprio_use_pose: bool = False
     use_language: bool = False
 
@@ -225,6 +228,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                 raise ValueError(f"augment_zoom_range must be [low, high] with 0 < low <= high, got {zoom}")
         if not 0 <= self.augment_prob <= 1:
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
+        if self.rotary_max_frequency <= 0:
+            raise ValueError(f"rotary_max_frequency must be > 0 radians per metre, got {self.rotary_max_frequency}")
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.drop_n_last_frames is None:

@@ -149,7 +149,7 @@ class FlowMatchActor3DModel(nn.Module):
             config.backbone, c, config.feature_stride, config.pretrained_backbone_weights,
             config.backbone_num_stages, config.freeze_backbone, config.use_group_norm,
         )
-        self.rotary = RotaryPositionEncoding3D(c, heads, config.rotary_base)
+        self.rotary = RotaryPositionEncoding3D(c, heads, config.rotary_base, config.rotary_max_frequency)
 
         n_prop = config.n_obs_steps * self.num_arms
         self.proprio_queries = nn.Embedding(n_prop, c)
