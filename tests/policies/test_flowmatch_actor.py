@@ -147,9 +147,10 @@ def test_rotary_max_frequency_scales_every_angle():
     cos, sin = rope(torch.tensor([[[0.01, 2.0, -1.0]]]))
     ang = 30.0 * torch.tensor([0.01, 0.01, 2.0, 2.0, 0.0, -1.0, -1.0, -0.1, -0.1, 0.0])
     sign = torch.tensor([-1.0, 1, -1, 1, 0, -1, 1, -1, 1, 0])
-    assert math.isclose(float(ang[0]), 0.3, abs_tol=1e-6)
     assert torch.allclose(cos[0, 0], torch.cos(ang), atol=1e-5)
     assert torch.allclose(sin[0, 0], sign * torch.sin(ang), atol=1e-5)
+    # the code itself turns the top x pair by 0.3 rad for 1 cm
+    assert math.isclose(math.atan2(float(sin[0, 0, 1]), float(cos[0, 0, 1])), 0.3, abs_tol=1e-5)
     with pytest.raises(ValueError, match="max_frequency must be > 0 radians per metre, got 0"):
         RotaryPositionEncoding3D(10, 2, max_frequency=0)
 
