@@ -477,6 +477,32 @@ def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     assert cfg["type"] == "3dfa" and keys.OBS_STATE not in cfg["input_features"]
 
 
+def test_ema_average_drives_inference_and_survives_save_load(tmp_path):
+    policy = FlowMatchActor3DPolicy(small_config(use_ema=True), dataset_stats=action_stats(4))
+    assert {id(p) for p in policy.get_optim_params()} == {id(p) for p in policy.model.parameters()}
+    batch = synthetic_batch(("front",))
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    online_weights = []
+    for _ in range(2):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        online_weights.append(policy.model.position_head[0].weight.detach().clone())
+    decay = 1 - 2 ** (-2 / 3)  # the second update's (power 2/3); the first copies the weights
+    torch.testing.assert_close(policy.ema.averaged.position_head[0].weight,
+                               decay * online_weights[0] + (1 - decay) * online_weights[1])
+    policy.eval()
+    noise = torch.randn(2, 4, 1, 3)
+    actions = policy.predict_action_chunk(batch, noise=noise)
+    assert not torch.allclose(actions, policy.model.generate(batch, noise=noise), atol=1e-4)
+    policy.save_pretrained(tmp_path)
+    loaded = FlowMatchActor3DPolicy.from_pretrained(tmp_path).eval()
+    assert torch.equal(loaded.predict_action_chunk(batch, noise=noise), actions)
+    assert torch.equal(loaded.model.position_head[0].weight, online_weights[1])  # training resumes these
+
+
 def test_cached_scene_keys_give_the_same_actions_as_recomputing_them_every_step():
     cams = ("front", "wrist")
     policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
@@ -571,6 +597,8 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DConfig(augment_prob=2)
     with pytest.raises(ValueError, match="rotary_max_frequency must be > 0 radians per metre, got -1"):
         FlowMatchActor3DConfig(rotary_max_frequency=-1.0)
+    with pytest.raises(ValueError, match=r"ema_max_decay in \[0, 1\); got ema_power=0.6666666666666666, ema_max_decay=1.0"):
+        FlowMatchActor3DConfig(ema_max_decay=1.0)
     with pytest.raises(RuntimeError, match="normaliser is unset"):
         FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
 
@@ -579,9 +607,9 @@ def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     schedules, history = {}, {}
-    relative, dropouts, zooms = {}, {}, {}
+    relative, dropouts, zooms, emas = {}, {}, {}, {}
     for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative",
-                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom"):
+                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom", "3dfa_cpu_ema"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
@@ -592,6 +620,7 @@ def test_cpu_presets_are_valid_configs():
         relative[name] = cfg.relative_positions
         dropouts[name] = (cfg.dropout, cfg.attention_dropout)
         zooms[name] = cfg.augment_zoom_range
+        emas[name] = cfg.use_ema
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert [n for n, r in relative.items() if r] == ["3dfa_cpu_relative"]
     # attention_dropout None follows dropout (test_attention_dropout_defaults_to_dropout_and_leaves_...)
@@ -599,6 +628,7 @@ def test_cpu_presets_are_valid_configs():
     # the README's 3dfa_cpu rows were trained without augmentation; only the zoom preset has it
     assert {n: z for n, z in zooms.items() if z is not None} == {"3dfa_cpu_zoom": [0.75, 1.25]}
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
+    assert [n for n, e in emas.items() if e] == ["3dfa_cpu_ema"]  # the authors' scripts train without one
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 
 

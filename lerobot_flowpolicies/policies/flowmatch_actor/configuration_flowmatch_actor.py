@@ -188,6 +188,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     # few-epoch budget (pos L1 0.06 vs 0.086) but not closed-loop reward (avg max 0.50 vs 1.22).
     scheduler_name: str | None = None
     scheduler_warmup_steps: int = 500
+    # EMA of the weights for inference (the authors' --use_ema, off in all their scripts; their warm-up
+    # 1 - (1 + step) ** -2/3, capped at 0.9999). Checkpoints then hold both copies; training resumes the online one.
+    use_ema: bool = False
+    ema_power: float = 2 / 3
+    ema_max_decay: float = 0.9999
 
     def __post_init__(self):
         super().__post_init__()
@@ -230,6 +235,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
         if self.rotary_max_frequency <= 0:
             raise ValueError(f"rotary_max_frequency must be > 0 radians per metre, got {self.rotary_max_frequency}")
+        if not 0 < self.ema_power or not 0 <= self.ema_max_decay < 1:
+            raise ValueError(
+                f"ema_power must be > 0 and ema_max_decay in [0, 1); got ema_power={self.ema_power}, "
+                f"ema_max_decay={self.ema_max_decay}"
+            )
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.drop_n_last_frames is None:

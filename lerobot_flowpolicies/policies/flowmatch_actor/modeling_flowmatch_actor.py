@@ -25,6 +25,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_flowpolicies.common import geometry, keys
 from lerobot_flowpolicies.common.calibration import parse_calibration
+from lerobot_flowpolicies.common.ema import EMA
 from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
 from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.common.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
@@ -546,6 +547,8 @@ class FlowMatchActor3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         self.model = FlowMatchActor3DModel(config)
         if dataset_stats is not None and keys.ACTION in dataset_stats:
             self.model.set_normalizer_from_stats(dataset_stats)
+        # Built after the normaliser so the average starts with it; updates copy buffers anyway.
+        self.ema = EMA(self.model, power=config.ema_power, max_decay=config.ema_max_decay) if config.use_ema else None
         self.reset()
 
     def get_optim_params(self):
@@ -559,9 +562,20 @@ class FlowMatchActor3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
         return self.model.compute_loss(batch)
 
     @torch.no_grad()
+    def update(self):
+        """Called by lerobot-train after every optimizer step."""
+        if self.ema is not None:
+            self.ema.update(self.model)
+
+    @property
+    def inference_model(self) -> FlowMatchActor3DModel:
+        """The EMA average when there is one: what inference uses."""
+        return self.ema.averaged if self.ema is not None else self.model
+
+    @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, horizon, action_dim); ``observation.ee_pose`` may be (B, D) or (B, nhist, D)."""
-        return self.model.generate(batch, noise=noise)
+        return self.inference_model.generate(batch, noise=noise)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
