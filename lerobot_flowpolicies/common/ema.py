@@ -1,6 +1,6 @@
 """Exponential moving average of a module's weights (Diffusion Policy / DP3's `EMAModel` schedule).
 
-Kept as a frozen submodule of the policy (3dfdp, h3dp), so `save_pretrained` writes the averaged weights
+Kept as a frozen submodule of the policy (3dfdp, h3dp; 3dfa with use_ema), so `save_pretrained` writes the averaged weights
 next to the online ones and `from_pretrained` restores both (inference uses the average, resuming
 training the online copy). Call `update(model)` after every optimizer step, i.e. from
 `PreTrainedPolicy.update()`.
@@ -56,3 +56,22 @@ class EMA(nn.Module):
                 avg.copy_(new)
         for avg, new in zip(self.averaged.buffers(), model.buffers(), strict=True):
             avg.copy_(new)
+
+
+class EMAInference:
+    """Policy mixin: ``self.ema`` (an EMA or None) averages ``self.model``; inference reads the average.
+
+    lerobot-train calls ``policy.update()`` after every optimizer step, which is where the average moves.
+    """
+
+    ema: EMA | None
+    model: nn.Module
+
+    @torch.no_grad()
+    def update(self) -> None:
+        if self.ema is not None:
+            self.ema.update(self.model)
+
+    @property
+    def inference_model(self) -> nn.Module:
+        return self.ema.averaged if self.ema is not None else self.model

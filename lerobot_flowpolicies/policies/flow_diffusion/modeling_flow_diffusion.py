@@ -16,7 +16,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 
-from lerobot_flowpolicies.common.ema import EMA
+from lerobot_flowpolicies.common.ema import EMA, EMAInference
 from lerobot_flowpolicies.common.geometry import farthest_point_sampling, gather_points
 from lerobot_flowpolicies.common.keys import (
     FLOW_DISPLACEMENTS,
@@ -357,7 +357,7 @@ class FlowDiffusion3DModel(nn.Module):
 # ---------------------------------------------------------------------------------------------
 # the policy
 # ---------------------------------------------------------------------------------------------
-class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
+class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
     """LeRobot policy wrapper: observation queues, action chunking, EMA, flow-label checks."""
 
     config_class = FlowDiffusion3DConfig
@@ -406,15 +406,9 @@ class FlowDiffusion3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
     # -- EMA -------------------------------------------------------------------------------
     @torch.no_grad()
     def update(self):
-        """Called by lerobot-train after every optimizer step: counts steps and moves the EMA copy."""
+        """Called by lerobot-train after every optimizer step: counts steps (the flow-source schedule) and moves the EMA copy."""
         self.num_updates += 1
-        if self.ema is not None:
-            self.ema.update(self.model)
-
-    @property
-    def inference_model(self) -> FlowDiffusion3DModel:
-        """The EMA average when there is one: what inference uses."""
-        return self.ema.averaged if self.ema is not None else self.model
+        super().update()
 
     # -- input checks --------------------------------------------------------------------
     def _check_inputs(self, batch: dict[str, Tensor], with_time: bool) -> None:

@@ -25,7 +25,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_flowpolicies.common import geometry, keys
 from lerobot_flowpolicies.common.calibration import parse_calibration
-from lerobot_flowpolicies.common.ema import EMA
+from lerobot_flowpolicies.common.ema import EMA, EMAInference
 from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
 from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.common.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
@@ -527,7 +527,7 @@ class FlowMatchActor3DModel(nn.Module):
 # ---------------------------------------------------------------------------------------------
 # LeRobot policy
 # ---------------------------------------------------------------------------------------------
-class FlowMatchActor3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
+class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
     """`--policy.type=3dfa`. See FlowMatchActor3DConfig for inputs, action modes and defaults."""
 
     config_class = FlowMatchActor3DConfig
@@ -560,17 +560,6 @@ class FlowMatchActor3DPolicy(FlowPolicyPretrained, PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         return self.model.compute_loss(batch)
-
-    @torch.no_grad()
-    def update(self):
-        """Called by lerobot-train after every optimizer step."""
-        if self.ema is not None:
-            self.ema.update(self.model)
-
-    @property
-    def inference_model(self) -> FlowMatchActor3DModel:
-        """The EMA average when there is one: what inference uses."""
-        return self.ema.averaged if self.ema is not None else self.model
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -19,7 +19,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_flowpolicies.common.ema import EMA
+from lerobot_flowpolicies.common.ema import EMA, EMAInference
 from lerobot_flowpolicies.common.keys import DEPTH_UNIT_SCALE
 from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
 from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
@@ -101,7 +101,7 @@ class H3DPModel(nn.Module):
         return torch.cat([feats, s.unsqueeze(1).expand(-1, k, -1)], dim=-1), q
 
 
-class H3DPPolicy(FlowPolicyPretrained, PreTrainedPolicy):
+class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
     config_class = H3DPConfig
     name = "h3dp"
     paper = PaperInfo(
@@ -170,15 +170,6 @@ class H3DPPolicy(FlowPolicyPretrained, PreTrainedPolicy):
             OBS_STATE: deque(maxlen=n),
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
-
-    def update(self):
-        """Called by lerobot-train after every optimizer step."""
-        if self.ema is not None:
-            self.ema.update(self.model)
-
-    @property
-    def inference_model(self) -> H3DPModel:
-        return self.ema.averaged if self.ema is not None else self.model
 
     # ---- inputs ------------------------------------------------------------------------------
     def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
