@@ -34,6 +34,16 @@ METAWORLD_TEST_ENV_ARGS = [
 ]
 
 
+def optimizer_step(policy, batch: dict, optimizer) -> float:
+    """One step the way lerobot-train takes it: loss, backward, optimizer step, then ``policy.update()`` (the EMA)."""
+    loss, _ = policy.forward(batch)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    policy.update()
+    return loss.item()
+
+
 def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict | None = None):
     """Run one of the installed console scripts (lerobot-train, flowpolicies-record, ...) as users do."""
     cmd = [str(BIN / args[0]), *args[1:]]

@@ -28,6 +28,7 @@ from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import
     PlanEncoder,
 )
 from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import make_3dfdp_pre_post_processors
+from tests.conftest import optimizer_step
 
 REPO = Path(__file__).resolve().parents[2]
 N_POINTS, M, T_F, STATE_DIM, ACTION_DIM = 128, 10, 16, 4, 4
@@ -327,11 +328,7 @@ def test_save_pretrained_from_pretrained_same_actions(tmp_path):
         FLOW_DISPLACEMENTS: {"min": np.full(3, -0.007), "max": np.full(3, 0.006)}})
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
     for _ in range(3):  # make online and EMA weights differ from the init
-        loss, _ = policy.forward(synthetic_batch())
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        policy.update()
+        optimizer_step(policy, synthetic_batch(), opt)
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["type"] == "3dfdp"
     loaded = FlowDiffusion3DPolicy.from_pretrained(tmp_path)

@@ -26,6 +26,7 @@ from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor impo
     rectified_flow_interpolate,
     rot6d_to_quaternion,
 )
+from tests.conftest import optimizer_step
 
 torch.set_num_threads(1)
 H = 32  # synthetic image size: a 4x4 token grid per camera at stride 8
@@ -461,10 +462,7 @@ def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     batch = synthetic_batch(cams, ee_dim=16, action_dim=16)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     for _ in range(2):  # move the weights (and GroupNorm/AdaLN) away from their init
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        optimizer_step(policy, batch, opt)
     policy.eval()
     policy.save_pretrained(tmp_path)
     loaded = FlowMatchActor3DPolicy.from_pretrained(tmp_path).eval()
@@ -484,11 +482,7 @@ def test_ema_average_drives_inference_and_survives_save_load(tmp_path):
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
     online_weights = []
     for _ in range(2):
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
+        optimizer_step(policy, batch, opt)
         online_weights.append(policy.model.position_head[0].weight.detach().clone())
     decay = 1 - 2 ** (-2 / 3)  # the second update's (power 2/3); the first copies the weights
     torch.testing.assert_close(policy.ema.averaged.position_head[0].weight,

@@ -20,6 +20,7 @@ from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
 from lerobot_flowpolicies.policies.h3dp.multiscale_quantizer import MultiScaleResidualQuantizer
 from lerobot_flowpolicies.policies.h3dp.noise_intervals import scale_for_timestep
 from lerobot_flowpolicies.policies.h3dp.vector_quantizer import LayeredCodebook, nearest_code, perplexity, straight_through
+from tests.conftest import optimizer_step
 
 REPO = Path(__file__).resolve().parents[2]
 CAM = "corner2"
@@ -283,12 +284,7 @@ def test_training_reduces_loss_on_a_fixed_batch():
     losses = []
     for _ in range(40):
         torch.manual_seed(1)  # same noise and timesteps every step: a pure fit of one batch
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
-        losses.append(loss.item())
+        losses.append(optimizer_step(policy, batch, opt))
     assert losses[-1] < 0.5 * losses[0]
     assert int(policy.ema.num_updates) == 40
 
@@ -310,11 +306,7 @@ def test_save_pretrained_from_pretrained_identical_actions(tmp_path):
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
     batch = synthetic_batch(cfg)
     for _ in range(3):
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
+        optimizer_step(policy, batch, opt)
     policy.save_pretrained(tmp_path)
     loaded = H3DPPolicy.from_pretrained(tmp_path)
     assert loaded.config.depth_min == cfg.depth_min and loaded.config.scales == cfg.scales
