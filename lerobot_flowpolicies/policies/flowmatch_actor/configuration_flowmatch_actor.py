@@ -189,7 +189,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     scheduler_name: str | None = None
     scheduler_warmup_steps: int = 500
     # EMA of the weights for inference (the authors' --use_ema, off in all their scripts; their warm-up
-    # 1 - (1 + step) ** -2/3, capped at 0.9999). Checkpoints then hold both copies; training resumes the online one.
+    # 1 - (1 + step) ** (-2/3), capped at 0.9999). Checkpoints then hold both copies; training resumes the online one.
     use_ema: bool = False
     ema_power: float = 2 / 3
     ema_max_decay: float = 0.9999
