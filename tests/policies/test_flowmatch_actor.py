@@ -601,9 +601,9 @@ def test_cpu_presets_are_valid_configs():
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     schedules, history = {}, {}
-    relative, dropouts, zooms, emas = {}, {}, {}, {}
+    relative, dropouts, zooms, emas, stages = {}, {}, {}, {}, {}
     for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative",
-                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom", "3dfa_cpu_ema"):
+                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom", "3dfa_cpu_ema", "3dfa_cpu_fpn4"):
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
@@ -615,6 +615,7 @@ def test_cpu_presets_are_valid_configs():
         dropouts[name] = (cfg.dropout, cfg.attention_dropout)
         zooms[name] = cfg.augment_zoom_range
         emas[name] = cfg.use_ema
+        stages[name] = cfg.backbone_num_stages
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert [n for n, r in relative.items() if r] == ["3dfa_cpu_relative"]
     # attention_dropout None follows dropout (test_attention_dropout_defaults_to_dropout_and_leaves_...)
@@ -622,7 +623,9 @@ def test_cpu_presets_are_valid_configs():
     # the README's 3dfa_cpu rows were trained without augmentation; only the zoom preset has it
     assert {n: z for n, z in zooms.items() if z is not None} == {"3dfa_cpu_zoom": [0.75, 1.25]}
     assert schedules["3dfa_cpu"] is None  # the authors' constant rate
-    assert [n for n, e in emas.items() if e] == ["3dfa_cpu_ema"]  # the authors' scripts train without one
+    assert [n for n, e in emas.items() if e] == ["3dfa_cpu_ema", "3dfa_cpu_fpn4"]  # the authors' scripts train without one
+    # the whole ResNet-18 under the stride-8 level only in 3dfa_cpu_fpn4; the others stop after layer2
+    assert {n: s for n, s in stages.items() if s != 2} == {"3dfa_cpu_fpn4": 4}
     assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
 
 
