@@ -598,12 +598,14 @@ def test_bad_configs_fail_clearly():
 
 
 def test_cpu_presets_are_valid_configs():
-    from lerobot_flowpolicies.bench.presets import resolve_preset
+    from lerobot_flowpolicies.bench.presets import PRESET_DIR, resolve_preset
 
+    # every 3dfa preset in configs/, so a new one is checked without being listed here
+    names = sorted(p.stem for p in PRESET_DIR.glob("3dfa_*.json"))
+    assert {"3dfa_cpu", "3dfa_cpu_ema", "3dfa_cpu_fpn4"} <= set(names), names
     schedules, history = {}, {}
     relative, dropouts, zooms, emas, stages = {}, {}, {}, {}, {}
-    for name in ("3dfa_cpu", "3dfa_cpu_ddpm", "3dfa_cpu_cosine", "3dfa_cpu_nhist1", "3dfa_cpu_relative",
-                 "3dfa_cpu_nodropout", "3dfa_cpu_zoom", "3dfa_cpu_ema", "3dfa_cpu_fpn4"):
+    for name in names:
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
