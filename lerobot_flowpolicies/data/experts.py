@@ -19,6 +19,38 @@ class ScriptedExpert(abc.ABC):
     @abc.abstractmethod
     def act(self, env, observation: dict) -> np.ndarray: ...
 
+    def position_action_dims(self, env) -> list[int] | None:
+        """Action components that are absolute end-effector positions in metres (None: the control
+        mode has none), where the recorder may add execution noise without changing their meaning."""
+        return None
+
+
+class ExecutionNoise:
+    """DART-style noise: a slowly drifting offset added to the positions the env executes, while the
+    dataset keeps the expert's clean action as the label.
+
+    Why: a scripted expert only visits its own path, so a policy that drifts a centimetre off it has
+    never seen the way back; with the executed path perturbed, the demos contain off-path states
+    labelled with the expert's target. The offset is AR(1) per component (``correlation`` per step,
+    stationary std ``std`` metres) so the arm really leaves the path instead of jittering around it,
+    and it is seeded by the episode seed so an episode regenerates exactly.
+    """
+
+    def __init__(self, std: float, correlation: float, dims: list[int], seed: int):
+        if std < 0 or not 0 <= correlation < 1:
+            raise ValueError(f"execution noise needs std >= 0 and 0 <= correlation < 1, got {std}, {correlation}")
+        self.std, self.correlation, self.dims = std, correlation, list(dims)
+        self.rng = np.random.default_rng([seed, 0xDA27])
+        self.offset = self.rng.normal(0.0, std, len(self.dims))
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute this step (a copy); advances the offset."""
+        executed = np.array(action, dtype=np.float32, copy=True)
+        executed[self.dims] += self.offset.astype(np.float32)
+        innovation = self.rng.normal(0.0, self.std * np.sqrt(1.0 - self.correlation**2), len(self.dims))
+        self.offset = self.correlation * self.offset + innovation
+        return executed
+
 
 def register_expert(env_type: str):
     def decorator(factory: Callable):

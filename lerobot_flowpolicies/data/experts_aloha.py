@@ -140,6 +140,9 @@ class AlohaWaypointExpert(ScriptedExpert):
             return self._joint_plan[min(t, len(self._joint_plan) - 1)].astype(np.float32)
         return self.ee_action(env, t).astype(np.float32)
 
+    def position_action_dims(self, env) -> list[int] | None:
+        return [0, 1, 2, 8, 9, 10] if env.control == "ee" else None  # per arm [xyz, quat wxyz, gripper]
+
     # -- internals ------------------------------------------------------------------------------
     def _plan_from(self, env, seed: int) -> None:
         start = env.ee_pose().astype(np.float64)

@@ -31,7 +31,7 @@ def scene_flow_label_errors(
     import mujoco
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_flowpolicies.data.record import env_from_recording, load_recording_meta
+    from lerobot_flowpolicies.data.record import env_from_recording, executed_actions, load_recording_meta
 
     meta = load_recording_meta(root)
     ds = LeRobotDataset(repo_id, root=root, episodes=[episode])
@@ -41,7 +41,7 @@ def scene_flow_label_errors(
         raise ValueError(f"episode {episode}: frame seed {seed} != recorded seed {meta['episode_seeds'][episode]}")
     env = env_from_recording(meta)
     camera = env.cameras[0]
-    actions = np.asarray(cols[keys.ACTION])
+    actions = executed_actions(meta, env, seed, np.asarray(cols[keys.ACTION]))
     n = len(actions)
     horizon = meta["flow_horizon"]
     extrinsics = np.asarray(cols[keys.extrinsics_key(camera)])

@@ -6,7 +6,8 @@
 Episodes are simulated in worker processes (one env each) and written in seed order by the main
 process, so the dataset does not depend on the worker count. Seeds are tried from `seed_start`
 upward; only successful episodes are kept, and every kept episode's seed is stored (per frame as
-`episode_seed` and in `meta/flowpolicies_recording.json`) so any episode can be regenerated.
+`episode_seed` and in `meta/flowpolicies_recording.json`) so any episode can be regenerated
+(with `action_noise_std`, the DART-style execution noise is seeded by the episode seed too).
 
 Bad input loses nothing: the task, cameras and crop box are checked on a probe env before the dataset
 root is created; each episode is checked whole (finite values, plausible metric depth, valid
@@ -27,6 +28,7 @@ import numpy as np
 
 from lerobot_flowpolicies.common import keys
 from lerobot_flowpolicies.common.calibration import validate_extrinsics, validate_intrinsics
+from lerobot_flowpolicies.data.experts import ExecutionNoise, make_expert
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
@@ -56,6 +58,12 @@ class RecordConfig:
     scene_flow: bool = True
     flow_num_queries: int = 100
     flow_horizon: int = 16
+    # DART-style execution noise (metres, stationary std of a drifting offset on the executed end-effector
+    # positions; the stored action stays the expert's clean one): demos that show the way back to the
+    # expert's path. 0 = off. Needs a control mode with absolute ee positions (aloha_3d control=ee).
+    action_noise_std: float = 0.0
+    # Per-step correlation of that offset (0.95 at 50 Hz: it drifts over ~0.4 s).
+    action_noise_correlation: float = 0.95
     num_workers: int = 1
     overwrite: bool = False
     push_to_hub: bool = False
@@ -65,6 +73,10 @@ class RecordConfig:
             raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}")
         if self.num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        if self.action_noise_std < 0:
+            raise ValueError(f"action_noise_std must be >= 0 metres, got {self.action_noise_std}")
+        if not 0 <= self.action_noise_correlation < 1:
+            raise ValueError(f"action_noise_correlation must be in [0, 1), got {self.action_noise_correlation}")
 
 
 # -- features ------------------------------------------------------------------------------
@@ -108,8 +120,6 @@ def _worker_init(cfg_dict: dict, env_type: str):
     torch.set_num_threads(1)
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_flowpolicies.data.experts import make_expert
-
     env_cfg = EnvConfig.get_choice_class(env_type)(**cfg_dict["env"])
     _WORKER["cfg"] = cfg_dict
     _WORKER["env"] = env_cfg.make_single_env(segmentation=cfg_dict["scene_flow"])
@@ -121,6 +131,10 @@ def run_episode(seed: int) -> dict:
     env, expert, cfg = _WORKER["env"], _WORKER["expert"], _WORKER["cfg"]
     obs, _ = env.reset(seed=seed)
     expert.reset(env, seed)
+    noise = None
+    if cfg["action_noise_std"] > 0:
+        noise = ExecutionNoise(cfg["action_noise_std"], cfg["action_noise_correlation"],
+                               expert.position_action_dims(env), seed)
     frames, poses, body_ids = [], [], []
     success = False
     for _ in range(env._max_episode_steps):
@@ -129,7 +143,7 @@ def run_episode(seed: int) -> dict:
         if cfg["scene_flow"]:
             poses.append(env.body_poses())
             body_ids.append(env.last_point_body_ids.copy())
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action if noise is None else noise(action))
         if info.get("is_success"):
             success = True
             break
@@ -215,9 +229,7 @@ def record(cfg: RecordConfig) -> Path:
     from tqdm import tqdm
 
     env_cfg = cfg.env
-    from lerobot_flowpolicies.data.experts import make_expert
-
-    make_expert(env_cfg)  # fail fast on an unknown task or env type, before any file is written
+    expert = make_expert(env_cfg)  # fail fast on an unknown task or env type, before any file is written
     root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
     if root.exists():
         if not cfg.overwrite:
@@ -232,7 +244,15 @@ def record(cfg: RecordConfig) -> Path:
     ee_dim = probe_env.observation_space["ee_pose"].shape[0]
     action_dim = probe_env.action_space.shape[0]
     task_description = probe_env.task_description
+    noise_dims = expert.position_action_dims(probe_env)
     probe_env.close()
+    if cfg.action_noise_std > 0 and noise_dims is None:
+        control = getattr(env_cfg, "control", None)
+        raise ValueError(
+            f"action_noise_std={cfg.action_noise_std} needs actions with absolute end-effector positions; "
+            f"{env_cfg.type}" + (f" control={control!r}" if control else "") + " has none "
+            "(use aloha_3d --env.control=ee, or action_noise_std=0)"
+        )
 
     features = dataset_features(cfg, state_dim, action_dim, ee_dim)
     dataset = LeRobotDataset.create(
@@ -240,7 +260,8 @@ def record(cfg: RecordConfig) -> Path:
         use_videos=cfg.dataset.video,
     )
     cfg_dict = {"env": _env_fields(env_cfg), "scene_flow": cfg.scene_flow,
-                "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon}
+                "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
+                "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation}
     max_attempts = cfg.max_attempts or 5 * cfg.num_episodes
     seeds = range(cfg.seed_start, cfg.seed_start + max_attempts)
     kept, rejected, frames_written = [], [], 0
@@ -287,6 +308,7 @@ def record(cfg: RecordConfig) -> Path:
             "frames": frames_written, "wall_s": wall, "frames_per_s": frames_written / wall if wall else 0.0,
             "num_workers": cfg.num_workers, "scene_flow": cfg.scene_flow,
             "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
+            "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation,
         }
         (root / RECORDING_META).write_text(json.dumps(summary, indent=2))
     if len(kept) < cfg.num_episodes:
@@ -328,6 +350,17 @@ def env_config_from_recording(meta: dict) -> EnvConfig:
 def env_from_recording(meta: dict):
     """A fresh single env configured exactly as the one that recorded ``meta`` (to regenerate episodes)."""
     return env_config_from_recording(meta).make_single_env()
+
+
+def executed_actions(meta: dict, env, seed: int, actions: np.ndarray) -> np.ndarray:
+    """What the env executed in the episode of ``seed``: the stored labels plus the recording's seeded
+    execution noise (none unless it was recorded with ``action_noise_std``), for replaying it."""
+    std = meta.get("action_noise_std", 0.0)
+    if not std:
+        return np.asarray(actions)
+    dims = make_expert(env_config_from_recording(meta)).position_action_dims(env)
+    noise = ExecutionNoise(std, meta["action_noise_correlation"], dims, seed)
+    return np.stack([noise(a) for a in np.asarray(actions, dtype=np.float32)])
 
 
 def main():

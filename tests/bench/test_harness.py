@@ -180,6 +180,7 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
     from lerobot.envs.configs import EnvConfig
 
     from lerobot_flowpolicies.bench.cli import _parse
+    from lerobot_flowpolicies.data.record import RecordConfig
 
     env_only = make_dataclass("EnvOnly", [("env", EnvConfig)])  # a real type: this module defers annotations
     protocols = sorted((REPO_ROOT / "configs" / "protocols").glob("*.json"))
@@ -190,6 +191,9 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
         assert env.type == cfg.env, path.name
         for policy in cfg.policies:
             resolve_preset(policy)
+        recording = draccus.parse(config_class=RecordConfig, args=[f"--env.type={cfg.env}", *cfg.record_args])
+        if path.stem == "cpu-aloha-ee-dart":  # noisy execution, clean labels; the rest from cpu-aloha-ee
+            assert recording.action_noise_std == 0.01 and env.control == "ee" and cfg.train_wall_s == 7200
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
