@@ -13,6 +13,8 @@ _EXPERT_FACTORIES: dict[str, Callable] = {}
 class ScriptedExpert(abc.ABC):
     """Produces actions in the env's own control mode; ``reset`` is called with the episode seed."""
 
+    variant = "default"  # which of the task's scripts it follows (``make_expert(..., variant)``)
+
     @abc.abstractmethod
     def reset(self, env, seed: int) -> None: ...
 
@@ -60,8 +62,9 @@ def register_expert(env_type: str):
     return decorator
 
 
-def make_expert(env_config) -> ScriptedExpert:
-    """Expert for ``env_config`` (imports the expert module of its env type on demand)."""
+def make_expert(env_config, variant: str | None = None) -> ScriptedExpert:
+    """Expert for ``env_config`` (imports the expert module of its env type on demand); ``variant``
+    picks one of a task's alternative scripts (None: its default)."""
     env_type = env_config.type
     if env_type not in _EXPERT_FACTORIES:
         module = {"metaworld_3d": "experts_metaworld", "aloha_3d": "experts_aloha"}.get(env_type)
@@ -69,4 +72,4 @@ def make_expert(env_config) -> ScriptedExpert:
             __import__(f"lerobot_flowpolicies.data.{module}")
     if env_type not in _EXPERT_FACTORIES:
         raise ValueError(f"no scripted expert for env type {env_type!r}; available: {sorted(_EXPERT_FACTORIES)}")
-    return _EXPERT_FACTORIES[env_type](env_config)
+    return _EXPERT_FACTORIES[env_type](env_config, variant)

@@ -109,9 +109,15 @@ def interpolate(waypoints: list[Waypoint], t: int) -> np.ndarray:
 class AlohaWaypointExpert(ScriptedExpert):
     """Base: per-arm waypoint lists built at reset from the start ee poses and object poses."""
 
-    def __init__(self, task: str, control: str):
+    variants: tuple[str, ...] = ("default",)  # scripts a subclass can follow, the first is the default
+
+    def __init__(self, task: str, control: str, variant: str | None = None):
+        variant = variant or self.variants[0]
+        if variant not in self.variants:
+            raise ValueError(f"expert_variant={variant!r} is not a {task} script; available: {list(self.variants)}")
         self.task = task
         self.control = control
+        self.variant = variant
         self.t = 0
         self._joint_plan: np.ndarray | None = None
         self.ee_rollout_success: bool | None = None  # joint mode: did the internal ee rollout succeed
@@ -206,6 +212,7 @@ class TransferCubeExpert(AlohaWaypointExpert):
     rolled 90 deg so its fingers close across the right ones, takes it; the right arm lets go."""
 
     meet = np.array([0.0, 0.5, 0.25])
+    variants = ("default", "continuous")
 
     def plan(self, start, objects):
         cube = objects[0].copy()
@@ -228,10 +235,22 @@ class TransferCubeExpert(AlohaWaypointExpert):
             Waypoint(360, m + [0.1, 0, 0.02], carry_q, 1.0),  # back off
             Waypoint(400, m + [0.1, 0, 0.02], carry_q, 1.0),
         ]
+        if self.variant == "continuous":
+            # never still before the grasp: the left arm's own pose tells a policy how far the
+            # hand-over has got, where a motionless wait leaves only the right arm's arrival as cue
+            approach = [
+                Waypoint(0, l0, lq0, 0.0),
+                Waypoint(150, m + [-0.15, 0, 0.0], left_q, 1.0),  # slow approach, turning the wrist
+                Waypoint(220, m + [-0.08, 0, -0.015], left_q, 1.0),  # faster as the cube arrives
+            ]
+        else:
+            approach = [
+                Waypoint(0, l0, lq0, 0.0),
+                Waypoint(100, m + [-0.12, 0, -0.015], left_q, 1.0),  # wait beside the meeting point
+                Waypoint(220, m + [-0.12, 0, -0.015], left_q, 1.0),
+            ]
         left = [
-            Waypoint(0, l0, lq0, 0.0),
-            Waypoint(100, m + [-0.12, 0, -0.015], left_q, 1.0),  # wait beside the meeting point
-            Waypoint(220, m + [-0.12, 0, -0.015], left_q, 1.0),
+            *approach,
             Waypoint(260, m + [0.0, 0, -0.015], left_q, 1.0),  # reach around the cube
             Waypoint(290, m + [0.0, 0, -0.015], left_q, 0.0),  # close
             Waypoint(360, m + [-0.1, 0, -0.015], left_q, 0.0),  # pull it away
@@ -317,13 +336,13 @@ class InsertionExpert(AlohaWaypointExpert):
 _EXPERTS = {"AlohaTransferCube-v0": TransferCubeExpert, "AlohaInsertion-v0": InsertionExpert}
 
 
-def make_aloha_expert(task: str, control: str = "joint") -> AlohaWaypointExpert:
+def make_aloha_expert(task: str, control: str = "joint", variant: str | None = None) -> AlohaWaypointExpert:
     from lerobot_flowpolicies.envs.aloha_tasks import aloha_task_spec
 
     name = aloha_task_spec(task).name
-    return _EXPERTS[name](name, control)
+    return _EXPERTS[name](name, control, variant)
 
 
 @register_expert("aloha_3d")
-def _make(env_config):
-    return make_aloha_expert(env_config.task, env_config.control)
+def _make(env_config, variant: str | None = None):
+    return make_aloha_expert(env_config.task, env_config.control, variant)

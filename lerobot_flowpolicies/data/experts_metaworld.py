@@ -23,7 +23,9 @@ class MetaWorldExpert(ScriptedExpert):
 
 
 @register_expert("metaworld_3d")
-def _make(env_config):
+def _make(env_config, variant: str | None = None):
+    if variant not in (None, "default"):
+        raise ValueError(f"expert_variant={variant!r} is not a Meta-World script; available: ['default']")
     from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
 
     tasks = expand_metaworld_tasks(env_config.task)

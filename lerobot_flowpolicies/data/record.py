@@ -64,6 +64,9 @@ class RecordConfig:
     action_noise_std: float = 0.0
     # Per-step correlation of that offset (0.95 at 50 Hz: it drifts over ~0.4 s).
     action_noise_correlation: float = 0.95
+    # One of the task's alternative scripted demonstrations (None: its default script); aloha_3d
+    # AlohaTransferCube-v0 has "continuous" (the receiving arm never stops before its grasp).
+    expert_variant: str | None = None
     num_workers: int = 1
     overwrite: bool = False
     push_to_hub: bool = False
@@ -123,7 +126,7 @@ def _worker_init(cfg_dict: dict, env_type: str):
     env_cfg = EnvConfig.get_choice_class(env_type)(**cfg_dict["env"])
     _WORKER["cfg"] = cfg_dict
     _WORKER["env"] = env_cfg.make_single_env(segmentation=cfg_dict["scene_flow"])
-    _WORKER["expert"] = make_expert(env_cfg)
+    _WORKER["expert"] = make_expert(env_cfg, cfg_dict["expert_variant"])
 
 
 def run_episode(seed: int) -> dict:
@@ -229,7 +232,7 @@ def record(cfg: RecordConfig) -> Path:
     from tqdm import tqdm
 
     env_cfg = cfg.env
-    expert = make_expert(env_cfg)  # fail fast on an unknown task or env type, before any file is written
+    expert = make_expert(env_cfg, cfg.expert_variant)  # fail fast on an unknown task or env type, before any file is written
     root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
     if root.exists():
         if not cfg.overwrite:
@@ -261,7 +264,8 @@ def record(cfg: RecordConfig) -> Path:
     )
     cfg_dict = {"env": _env_fields(env_cfg), "scene_flow": cfg.scene_flow,
                 "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
-                "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation}
+                "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation,
+                "expert_variant": cfg.expert_variant}
     max_attempts = cfg.max_attempts or 5 * cfg.num_episodes
     seeds = range(cfg.seed_start, cfg.seed_start + max_attempts)
     kept, rejected, frames_written = [], [], 0
@@ -309,6 +313,7 @@ def record(cfg: RecordConfig) -> Path:
             "num_workers": cfg.num_workers, "scene_flow": cfg.scene_flow,
             "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
             "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation,
+            "expert_variant": expert.variant,
         }
         (root / RECORDING_META).write_text(json.dumps(summary, indent=2))
     if len(kept) < cfg.num_episodes:
