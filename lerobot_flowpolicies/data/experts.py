@@ -38,9 +38,21 @@ class ExecutionNoise:
     and it is seeded by the episode seed so an episode regenerates exactly.
     """
 
+    @staticmethod
+    def check(std: float, correlation: float) -> None:
+        """Named after the recorder's flags, which are where these numbers come from."""
+        if std < 0:
+            raise ValueError(f"action_noise_std must be >= 0 metres, got {std}")
+        if not 0 <= correlation < 1:
+            raise ValueError(f"action_noise_correlation must be in [0, 1), got {correlation}")
+
+    @classmethod
+    def for_episode(cls, expert: "ScriptedExpert", env, seed: int, std: float, correlation: float):
+        """The noise of the episode of ``seed`` (None when ``std`` is 0), as recorder and replay build it."""
+        return cls(std, correlation, expert.position_action_dims(env), seed) if std > 0 else None
+
     def __init__(self, std: float, correlation: float, dims: list[int], seed: int):
-        if std < 0 or not 0 <= correlation < 1:
-            raise ValueError(f"execution noise needs std >= 0 and 0 <= correlation < 1, got {std}, {correlation}")
+        self.check(std, correlation)
         self.std, self.correlation, self.dims = std, correlation, list(dims)
         self.rng = np.random.default_rng([seed, 0xDA27])
         self.offset = self.rng.normal(0.0, std, len(self.dims))

@@ -76,10 +76,7 @@ class RecordConfig:
             raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}")
         if self.num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
-        if self.action_noise_std < 0:
-            raise ValueError(f"action_noise_std must be >= 0 metres, got {self.action_noise_std}")
-        if not 0 <= self.action_noise_correlation < 1:
-            raise ValueError(f"action_noise_correlation must be in [0, 1), got {self.action_noise_correlation}")
+        ExecutionNoise.check(self.action_noise_std, self.action_noise_correlation)
 
 
 # -- features ------------------------------------------------------------------------------
@@ -134,10 +131,7 @@ def run_episode(seed: int) -> dict:
     env, expert, cfg = _WORKER["env"], _WORKER["expert"], _WORKER["cfg"]
     obs, _ = env.reset(seed=seed)
     expert.reset(env, seed)
-    noise = None
-    if cfg["action_noise_std"] > 0:
-        noise = ExecutionNoise(cfg["action_noise_std"], cfg["action_noise_correlation"],
-                               expert.position_action_dims(env), seed)
+    noise = ExecutionNoise.for_episode(expert, env, seed, cfg["action_noise_std"], cfg["action_noise_correlation"])
     frames, poses, body_ids = [], [], []
     success = False
     for _ in range(env._max_episode_steps):
@@ -363,8 +357,8 @@ def executed_actions(meta: dict, env, seed: int, actions: np.ndarray) -> np.ndar
     std = meta.get("action_noise_std", 0.0)
     if not std:
         return np.asarray(actions)
-    dims = make_expert(env_config_from_recording(meta)).position_action_dims(env)
-    noise = ExecutionNoise(std, meta["action_noise_correlation"], dims, seed)
+    expert = make_expert(env_config_from_recording(meta), meta.get("expert_variant"))
+    noise = ExecutionNoise.for_episode(expert, env, seed, std, meta["action_noise_correlation"])
     return np.stack([noise(a) for a in np.asarray(actions, dtype=np.float32)])
 
 

@@ -124,7 +124,7 @@ def test_execution_noise_drifts_with_its_std_and_correlation_and_leaves_the_labe
     np.testing.assert_allclose(lag1, 0.9, atol=0.02)
     again = ExecutionNoise(std=0.01, correlation=0.9, dims=[0, 2], seed=7)
     assert np.array_equal(again(label), executed[0])  # seeded by the episode seed: episodes regenerate
-    with pytest.raises(ValueError, match="0 <= correlation < 1, got 0.01, 1.0"):
+    with pytest.raises(ValueError, match=r"action_noise_correlation must be in \[0, 1\), got 1.0"):
         ExecutionNoise(std=0.01, correlation=1.0, dims=[0], seed=0)
 
 
@@ -144,7 +144,8 @@ def test_action_noise_needs_absolute_ee_positions_and_fails_before_writing(tmp_p
 
 @pytest.mark.slow
 def test_aloha_ee_recording_with_execution_noise_stores_clean_labels_and_replays(tmp_path):
-    """DART-style demos: the env executes label + seeded offset, the dataset keeps the expert's label."""
+    """DART-style demos: the env executes label + seeded offset, the dataset keeps the expert's label
+    (here with the continuous hand-over script, which the recorder's workers must follow too)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_flowpolicies.data.experts import make_expert
@@ -155,16 +156,18 @@ def test_aloha_ee_recording_with_execution_noise_stores_clean_labels_and_replays
     env_cfg = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", image_height=16, image_width=16,
                                num_points=32)
     root = tmp_path / "noisy"
-    cfg = RecordConfig(env=env_cfg, num_episodes=1, max_attempts=10, scene_flow=False, action_noise_std=0.01)
+    cfg = RecordConfig(env=env_cfg, num_episodes=1, max_attempts=10, scene_flow=False, action_noise_std=0.01,
+                       expert_variant="continuous")
     cfg.dataset.repo_id, cfg.dataset.root = "local/noisy", str(root)
     record(cfg)
     meta = load_recording_meta(root)
     assert meta["action_noise_std"] == 0.01 and meta["action_noise_correlation"] == 0.95
+    assert meta["expert_variant"] == "continuous"
     seed = meta["episode_seeds"][0]
     cols = LeRobotDataset("local/noisy", root=root).hf_dataset.with_format("numpy")
     labels, ee = np.asarray(cols[keys.ACTION]), np.asarray(cols[keys.OBS_EE_POSE])
 
-    env, expert = env_from_recording(meta), make_expert(env_cfg)
+    env, expert = env_from_recording(meta), make_expert(env_cfg, "continuous")
     env.reset(seed=seed)
     expert.reset(env, seed)
     open_loop = [t for t in range(len(labels)) if not 220 <= t < 300]  # the expert's correct() is idle there

@@ -182,3 +182,49 @@ def test_joint_replay_of_expert_succeeds(task):
         if terminated or truncated:
             break
     assert info["is_success"] and reward == 4
+
+
+def _left_arm_path(variant):
+    from lerobot_flowpolicies.data.experts_aloha import TransferCubeExpert, interpolate
+
+    expert = TransferCubeExpert("AlohaTransferCube-v0", "ee", variant)
+    start = np.zeros(16)
+    start[:3], start[3], start[8:11], start[11] = [-0.183, 0.5, 0.307], 1.0, [0.183, 0.5, 0.307], 1.0
+    left, _ = expert.plan(start, [np.array([0.1, 0.54, 0.05])])
+    return np.stack([interpolate(left, t)[:3] for t in range(261)])
+
+
+def test_continuous_handover_never_stops_before_the_grasp():
+    """The default script's left arm waits motionless for 120 steps; the continuous one always moves,
+    at the hand-computed leg speeds: 65.9 mm / 150, 71.6 mm / 70, then 80 mm / 40 steps."""
+    default_speed = np.linalg.norm(np.diff(_left_arm_path("default"), axis=0), axis=1)
+    assert np.all(default_speed[100:220] == 0.0)
+    speed = np.linalg.norm(np.diff(_left_arm_path("continuous"), axis=0), axis=1) * 1000  # mm per step
+    np.testing.assert_allclose(speed[:150], 65.9 / 150, rtol=2e-3)
+    np.testing.assert_allclose(speed[150:220], 71.6 / 70, rtol=2e-3)
+    np.testing.assert_allclose(speed[220:260], 2.0, rtol=1e-6)
+
+
+def test_continuous_handover_succeeds_in_physics():
+    from lerobot_flowpolicies.data.experts import make_expert
+
+    cfg = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", image_height=8, image_width=8)
+    env, expert = cfg.make_single_env(), make_expert(cfg, "continuous")
+    for seed in (0, 1):
+        env.reset_physics(seed)
+        expert.reset(env, seed)
+        rewards = [env.step_physics(expert.act(env, None)) for _ in range(cfg.episode_length)]
+        assert max(rewards) == 4, (seed, max(rewards))
+
+
+def test_unknown_expert_variant_names_the_scripts():
+    from lerobot_flowpolicies.data.experts import make_expert
+    from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+
+    with pytest.raises(ValueError, match=r"expert_variant='contnuous' is not a AlohaTransferCube-v0 script; "
+                                         r"available: \['default', 'continuous'\]"):
+        make_expert(Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", **SMALL), "contnuous")
+    with pytest.raises(ValueError, match=r"available: \['default'\]"):
+        make_expert(Aloha3DEnvConfig(task="AlohaInsertion-v0", control="ee", **SMALL), "continuous")
+    with pytest.raises(ValueError, match="is not a Meta-World script"):
+        make_expert(MetaWorld3DEnvConfig(task="drawer-open-v3"), "continuous")
