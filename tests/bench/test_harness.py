@@ -194,6 +194,9 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
         recording = draccus.parse(config_class=RecordConfig, args=[f"--env.type={cfg.env}", *cfg.record_args])
         if path.stem == "cpu-aloha-ee-dart":  # noisy execution, clean labels; the rest from cpu-aloha-ee
             assert recording.action_noise_std == 0.01 and env.control == "ee" and cfg.train_wall_s == 7200
+        if path.stem == "cpu-aloha-ee-continuous-dart":  # both demo fixes in one recording
+            assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
+            assert recording.action_noise_correlation == 0.95 and cfg.tasks == ["AlohaTransferCube-v0"]
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
