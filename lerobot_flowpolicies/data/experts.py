@@ -13,7 +13,17 @@ _EXPERT_FACTORIES: dict[str, Callable] = {}
 class ScriptedExpert(abc.ABC):
     """Produces actions in the env's own control mode; ``reset`` is called with the episode seed."""
 
-    variant = "default"  # which of the task's scripts it follows (``make_expert(..., variant)``)
+    variants: tuple[str, ...] = ("default",)  # scripts a subclass can follow, the first is the default
+    variant = "default"  # which of them this instance follows (``make_expert(..., variant)``)
+
+    @classmethod
+    def resolve_variant(cls, variant: str | None, scripts_of: str) -> str:
+        """``variant`` checked against ``variants`` (None: the default); ``scripts_of`` names the task
+        or benchmark in the error, so a typo in ``--expert_variant`` fails before anything is recorded."""
+        variant = variant or cls.variants[0]
+        if variant not in cls.variants:
+            raise ValueError(f"expert_variant={variant!r} is not a {scripts_of} script; available: {list(cls.variants)}")
+        return variant
 
     @abc.abstractmethod
     def reset(self, env, seed: int) -> None: ...

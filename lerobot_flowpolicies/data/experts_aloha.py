@@ -109,15 +109,10 @@ def interpolate(waypoints: list[Waypoint], t: int) -> np.ndarray:
 class AlohaWaypointExpert(ScriptedExpert):
     """Base: per-arm waypoint lists built at reset from the start ee poses and object poses."""
 
-    variants: tuple[str, ...] = ("default",)  # scripts a subclass can follow, the first is the default
-
     def __init__(self, task: str, control: str, variant: str | None = None):
-        variant = variant or self.variants[0]
-        if variant not in self.variants:
-            raise ValueError(f"expert_variant={variant!r} is not a {task} script; available: {list(self.variants)}")
+        self.variant = self.resolve_variant(variant, task)
         self.task = task
         self.control = control
-        self.variant = variant
         self.t = 0
         self._joint_plan: np.ndarray | None = None
         self.ee_rollout_success: bool | None = None  # joint mode: did the internal ee rollout succeed

@@ -9,7 +9,8 @@ from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
 
 
 class MetaWorldExpert(ScriptedExpert):
-    def __init__(self, task: str):
+    def __init__(self, task: str, variant: str | None = None):
+        self.variant = self.resolve_variant(variant, "Meta-World")
         import metaworld.policies as mw_policies
 
         policy_name = metaworld_task_tables().expert_policy_names[task]
@@ -24,11 +25,9 @@ class MetaWorldExpert(ScriptedExpert):
 
 @register_expert("metaworld_3d")
 def _make(env_config, variant: str | None = None):
-    if variant not in (None, "default"):
-        raise ValueError(f"expert_variant={variant!r} is not a Meta-World script; available: ['default']")
     from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
 
     tasks = expand_metaworld_tasks(env_config.task)
     if len(tasks) != 1:
         raise ValueError(f"recording needs one Meta-World task, got {env_config.task!r} ({len(tasks)} tasks)")
-    return MetaWorldExpert(tasks[0])
+    return MetaWorldExpert(tasks[0], variant)

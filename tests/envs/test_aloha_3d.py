@@ -226,5 +226,5 @@ def test_unknown_expert_variant_names_the_scripts():
         make_expert(Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", **SMALL), "contnuous")
     with pytest.raises(ValueError, match=r"available: \['default'\]"):
         make_expert(Aloha3DEnvConfig(task="AlohaInsertion-v0", control="ee", **SMALL), "continuous")
-    with pytest.raises(ValueError, match="is not a Meta-World script"):
+    with pytest.raises(ValueError, match=r"expert_variant='continuous' is not a Meta-World script; available: \['default'\]"):
         make_expert(MetaWorld3DEnvConfig(task="drawer-open-v3"), "continuous")
