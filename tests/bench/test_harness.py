@@ -197,6 +197,9 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
         if path.stem == "cpu-aloha-ee-continuous-dart":  # both demo fixes in one recording
             assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
             assert recording.action_noise_correlation == 0.95 and cfg.tasks == ["AlohaTransferCube-v0"]
+        if path.stem == "cpu-aloha-ee-continuous-dart-smooth":  # the same training, smoothed at evaluation
+            assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
+            assert cfg.eval_args == ["--policy.action_smoothing=0.3"] and cfg.policies == ["3dfa_cpu_fpn4"]
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]

@@ -25,6 +25,7 @@ from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor impo
     quaternion_to_6d,
     rectified_flow_interpolate,
     rot6d_to_quaternion,
+    smooth_positions,
 )
 from tests.conftest import optimizer_step
 
@@ -572,6 +573,45 @@ def test_fixed_calibration_file_replaces_missing_calibration(tmp_path):
     assert torch.isfinite(loss)
 
 
+def test_smooth_positions_hand_computed():
+    """Two arms x [xyz, quat, gripper]: only each arm's xyz moves alpha of the way from the previous action."""
+    prev = torch.tensor([[0.0, 0.0, 0.0, 1, 0, 0, 0, 1.0, 1.0, 2.0, 3.0, 1, 0, 0, 0, 0.0]])
+    new = torch.tensor([[1.0, -1.0, 0.5, 0, 1, 0, 0, 0.0, 2.0, 2.0, 2.0, 0, 0, 1, 0, 1.0]])
+    out = smooth_positions(new, prev, 0.25, per_arm=8)
+    expected = torch.tensor([[0.25, -0.25, 0.125, 0, 1, 0, 0, 0.0, 1.25, 2.0, 2.75, 0, 0, 1, 0, 1.0]])
+    assert torch.allclose(out, expected)
+    assert torch.equal(smooth_positions(new, None, 0.25, per_arm=8), new)  # first step of an episode
+    assert torch.allclose(smooth_positions(new, prev, 1.0, per_arm=8), new)
+
+
+def test_action_smoothing_filters_the_executed_positions_across_chunks_and_resets_per_episode():
+    ee_dim = action_dim = 16  # two arms, ee_quat
+    stats = action_stats(action_dim)
+    raw = FlowMatchActor3DPolicy(small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2), dataset_stats=stats)
+    smoothed = FlowMatchActor3DPolicy(
+        small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2, action_smoothing=0.5), dataset_stats=stats
+    )
+    smoothed.load_state_dict(raw.state_dict())
+    raw.eval(), smoothed.eval()
+    batch = synthetic_batch(("front",), ee_dim=ee_dim, action_dim=action_dim)
+    obs = {k: v[:, -1] for k, v in batch.items() if k.startswith("observation.")}
+    torch.manual_seed(0)
+    raw_actions = [raw.select_action(obs) for _ in range(4)]  # two chunks
+    torch.manual_seed(0)
+    got = [smoothed.select_action(obs) for _ in range(4)]
+    assert torch.equal(got[0], raw_actions[0])
+    expected = raw_actions[0]
+    for raw_a, got_a in zip(raw_actions[1:], got[1:]):
+        expected = smooth_positions(raw_a, expected, 0.5, per_arm=8)
+        assert torch.allclose(got_a, expected)
+    xyz = [0, 1, 2, 8, 9, 10]
+    assert not torch.allclose(got[2][:, xyz], raw_actions[2][:, xyz])  # the chunk boundary is smoothed too
+    assert torch.equal(got[2][:, 3:8], raw_actions[2][:, 3:8])
+    smoothed.reset()
+    torch.manual_seed(0)
+    assert torch.equal(smoothed.select_action(obs), raw_actions[0])  # a new episode starts unfiltered
+
+
 def test_bad_configs_fail_clearly():
     with pytest.raises(ValueError, match="use_language"):
         FlowMatchActor3DConfig(use_language=True)
@@ -585,6 +625,10 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DConfig(relative_positions=True, relative_position_range=0)
     with pytest.raises(FlowMatchActorInputError, match="delta_xyz actions found here are relative already"):
         FlowMatchActor3DPolicy(small_config(relative_positions=True))
+    with pytest.raises(ValueError, match=r"action_smoothing must be in \(0, 1\] \(1 = no smoothing\) or null \(off\), got 0"):
+        FlowMatchActor3DConfig(action_smoothing=0.0)
+    with pytest.raises(FlowMatchActorInputError, match="action_smoothing applies to absolute end-effector positions"):
+        FlowMatchActor3DPolicy(small_config(action_smoothing=0.3))
     with pytest.raises(ValueError, match=r"augment_zoom_range must be \[low, high\] with 0 < low <= high, got \[1.2, 0.8\]"):
         FlowMatchActor3DConfig(augment_zoom_range=[1.2, 0.8])
     with pytest.raises(ValueError, match=r"augment_prob must be in \[0, 1\], got 2"):

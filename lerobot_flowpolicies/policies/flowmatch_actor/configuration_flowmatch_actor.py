@@ -128,6 +128,10 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     delta_margin_fraction: float = 0.05
     relative_positions: bool = False  # ee_* modes: denoise offsets from the current end-effector position
     relative_position_range: float = 0.15  # metres mapped to +-1 (ALOHA's 16-step chunks move <= 0.12 m)
+    # Low-pass on the executed end-effector positions (ee_* modes; not in the paper, None = off): each step
+    # moves this fraction of the way from the last executed target to the predicted one, across chunk
+    # boundaries. On ALOHA TransferCube the predicted targets scatter ~1 cm a step and shake the cube loose (README).
+    action_smoothing: float | None = None
 
     # Scene encoder.
     backbone: str = "resnet50"  # resnet18/34/50/101 or clip_rn50
@@ -242,6 +246,10 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             )
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
+        if self.action_smoothing is not None and not 0 < self.action_smoothing <= 1:
+            raise ValueError(
+                f"action_smoothing must be in (0, 1] (1 = no smoothing) or null (off), got {self.action_smoothing}"
+            )
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
 
@@ -346,6 +354,11 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise FlowMatchActorInputError(
                 "relative_positions=true applies to absolute end-effector actions (ee_quat / ee_6d); the 4-D "
                 "delta_xyz actions found here are relative already: leave relative_positions false"
+            )
+        if self.action_smoothing is not None and self.resolved_action_mode() == "delta_xyz":
+            raise FlowMatchActorInputError(
+                "action_smoothing applies to absolute end-effector positions (ee_quat / ee_6d); the actions found "
+                "here are 4-D delta_xyz: leave action_smoothing null"
             )
         self.input_features = {k: v for k, v in feats.items() if k in keep}
 
