@@ -597,6 +597,6 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
         action = self._action_queue.popleft()
         if self.config.action_smoothing is not None:
             action = smooth_positions(action, self._last_action, self.config.action_smoothing,
-                                      ACTION_PER_ARM[self.config.resolved_action_mode()])
+                                      ACTION_PER_ARM[self.model.mode])
             self._last_action = action
         return action
