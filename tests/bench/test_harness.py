@@ -17,6 +17,7 @@ from lerobot_flowpolicies.bench.machine import REPO_ROOT
 from lerobot_flowpolicies.bench.presets import cli_value, load_preset_file, resolve_preset, select_input_features
 from lerobot_flowpolicies.bench.results import REQUIRED, ResultSchemaError, load_results, validate_row, write_result
 from lerobot_flowpolicies.bench.runner import Bench, BenchError, Dataset, RunSpec, parse_train_metrics, plan_runs
+from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
 
 CHECKER = REPO_ROOT.parent / "shared" / "tools" / "check_results.py"
 BIN = Path(sys.executable).parent
@@ -200,6 +201,11 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
         if path.stem == "cpu-aloha-ee-continuous-dart-smooth":  # the same training, smoothed at evaluation
             assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
             assert cfg.eval_args == ["--policy.action_smoothing=0.3"] and cfg.policies == ["3dfa_cpu_fpn4"]
+        if path.stem == "cpu-aloha-ee-continuous-dart-steady":  # the same training, ensembled + smoothed
+            assert recording.expert_variant == "continuous" and cfg.policies == ["3dfa_cpu_fpn4"]
+            policy = draccus.parse(config_class=FlowMatchActor3DConfig,
+                                   args=["--" + a.removeprefix("--policy.") for a in cfg.eval_args])
+            assert (policy.temporal_ensemble_coeff, policy.n_action_steps, policy.action_smoothing) == (0.01, 4, 0.3)
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]

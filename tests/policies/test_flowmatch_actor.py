@@ -25,8 +25,8 @@ from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor impo
     quaternion_to_6d,
     rectified_flow_interpolate,
     rot6d_to_quaternion,
-    smooth_positions,
 )
+from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from tests.conftest import optimizer_step
 
 torch.set_num_threads(1)
@@ -612,6 +612,49 @@ def test_action_smoothing_filters_the_executed_positions_across_chunks_and_reset
     assert torch.equal(smoothed.select_action(obs), raw_actions[0])  # a new episode starts unfiltered
 
 
+def _ee_chunk(x, horizon, quat=(1.0, 0, 0, 0), gripper=0.0):
+    """(1, horizon, 8) one-arm ee_quat chunk holding x in the first coordinate."""
+    step = torch.tensor([x, 0.0, 0.0, *quat, gripper])
+    return step.expand(1, horizon, 8).clone()
+
+
+def test_chunk_ensembler_hand_computed_weights_and_quaternion_signs():
+    """coeff = ln 2: the i-th prediction of a step weighs 2**-i, so the mean of 1, 4, 7 is
+    (1 + 4/2 + 7/4) / (1 + 1/2 + 1/4) = 4.75 / 1.75 on the steps all three chunks cover."""
+    ens = ChunkEnsembler(math.log(2), per_arm=8, quaternions=True)
+    ens.add_chunk(_ee_chunk(1.0, 4))
+    assert ens.pop()[0, 0].item() == 1.0 and len(ens) == 3
+    ens.add_chunk(_ee_chunk(4.0, 4, quat=(-1.0, 0, 0, 0), gripper=1.0))  # -q is the same rotation as q
+    first = ens.pop()
+    assert first[0, 0].item() == pytest.approx(2.0)  # (1 + 4/2) / 1.5
+    assert first[0, 7].item() == pytest.approx(1 / 3)  # grippers are averaged too
+    assert torch.allclose(first[0, 3:7], torch.tensor([1.0, 0, 0, 0]))  # aligned, not cancelled out
+    ens.add_chunk(_ee_chunk(7.0, 4))
+    got = [ens.pop()[0, 0].item() for _ in range(4)]
+    assert got == pytest.approx([4.75 / 1.75, 4.75 / 1.75, (4 + 7 / 2) / 1.5, 7.0])
+    with pytest.raises(RuntimeError, match="no predicted step left"):
+        ens.pop()
+    ens.add_chunk(_ee_chunk(9.0, 4))  # an empty ensemble starts over at weight 1
+    assert ens.pop()[0, 0].item() == 9.0
+
+
+def test_temporal_ensembling_averages_overlapping_chunks_in_select_action_and_resets_per_episode():
+    ee_dim = action_dim = 8  # one arm, ee_quat
+    policy = FlowMatchActor3DPolicy(
+        small_config(ee_dim=ee_dim, action_dim=action_dim, horizon=4, n_action_steps=2, temporal_ensemble_coeff=0.0),
+        dataset_stats=action_stats(action_dim),
+    ).eval()
+    chunks = iter([_ee_chunk(x, 4) + torch.arange(4.0)[None, :, None] * torch.eye(8)[0] for x in (0.0, 10.0, 20.0)])
+    policy.predict_action_chunk = lambda batch, noise=None: next(chunks)
+    obs = {k: v[:1, -1] for k, v in synthetic_batch(("front",), b=1, ee_dim=ee_dim, action_dim=action_dim).items()
+           if k.startswith("observation.")}
+    got = [policy.select_action(obs)[0, 0].item() for _ in range(4)]
+    # chunk 0 predicts 0,1,2,3 for steps 0-3; chunk 1 (at step 2) predicts 10,11,.. for steps 2-5: plain means
+    assert got == pytest.approx([0.0, 1.0, (2 + 10) / 2, (3 + 11) / 2])
+    policy.reset()
+    assert policy.select_action(obs)[0, 0].item() == 20.0  # a new episode does not average with the old one
+
+
 def test_bad_configs_fail_clearly():
     with pytest.raises(ValueError, match="use_language"):
         FlowMatchActor3DConfig(use_language=True)
@@ -627,8 +670,12 @@ def test_bad_configs_fail_clearly():
         FlowMatchActor3DPolicy(small_config(relative_positions=True))
     with pytest.raises(ValueError, match=r"action_smoothing must be in \(0, 1\] \(1 = no smoothing\) or null \(off\), got 0"):
         FlowMatchActor3DConfig(action_smoothing=0.0)
-    with pytest.raises(FlowMatchActorInputError, match="action_smoothing applies to absolute end-effector positions"):
+    with pytest.raises(FlowMatchActorInputError, match="action_smoothing applies to absolute end-effector poses"):
         FlowMatchActor3DPolicy(small_config(action_smoothing=0.3))
+    with pytest.raises(ValueError, match=r"temporal_ensemble_coeff must be a finite number >= 0 .* got -0.1"):
+        FlowMatchActor3DConfig(temporal_ensemble_coeff=-0.1)
+    with pytest.raises(FlowMatchActorInputError, match="found here are 4-D delta_xyz: leave temporal_ensemble_coeff null"):
+        FlowMatchActor3DPolicy(small_config(temporal_ensemble_coeff=0.01))
     with pytest.raises(ValueError, match=r"augment_zoom_range must be \[low, high\] with 0 < low <= high, got \[1.2, 0.8\]"):
         FlowMatchActor3DConfig(augment_zoom_range=[1.2, 0.8])
     with pytest.raises(ValueError, match=r"augment_prob must be in \[0, 1\], got 2"):

@@ -5,6 +5,7 @@ Light to import: no torchvision, diffusers or simulator here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -132,6 +133,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     # moves this fraction of the way from the last executed target to the predicted one, across chunk
     # boundaries. On ALOHA TransferCube the predicted targets scatter ~1 cm a step and shake the cube loose (README).
     action_smoothing: float | None = None
+    # ACT's temporal ensembling (ee_* modes; not in the paper, None = off), re-planning every n_action_steps:
+    # each executed step averages every chunk that predicted it, weights exp(-coeff * i), i = 0 the oldest.
+    temporal_ensemble_coeff: float | None = None
 
     # Scene encoder.
     backbone: str = "resnet50"  # resnet18/34/50/101 or clip_rn50
@@ -250,6 +254,13 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise ValueError(
                 f"action_smoothing must be in (0, 1] (1 = no smoothing) or null (off), got {self.action_smoothing}"
             )
+        if self.temporal_ensemble_coeff is not None and not (
+            math.isfinite(self.temporal_ensemble_coeff) and self.temporal_ensemble_coeff >= 0
+        ):
+            raise ValueError(
+                f"temporal_ensemble_coeff must be a finite number >= 0 (0 = plain mean) or null (off), "
+                f"got {self.temporal_ensemble_coeff}"
+            )
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
 
@@ -355,11 +366,12 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                 "relative_positions=true applies to absolute end-effector actions (ee_quat / ee_6d); the 4-D "
                 "delta_xyz actions found here are relative already: leave relative_positions false"
             )
-        if self.action_smoothing is not None and self.resolved_action_mode() == "delta_xyz":
-            raise FlowMatchActorInputError(
-                "action_smoothing applies to absolute end-effector positions (ee_quat / ee_6d); the actions found "
-                "here are 4-D delta_xyz: leave action_smoothing null"
-            )
+        for option in ("action_smoothing", "temporal_ensemble_coeff"):
+            if getattr(self, option) is not None and self.resolved_action_mode() == "delta_xyz":
+                raise FlowMatchActorInputError(
+                    f"{option} applies to absolute end-effector poses (ee_quat / ee_6d); the actions found "
+                    f"here are 4-D delta_xyz: leave {option} null"
+                )
         self.input_features = {k: v for k, v in feats.items() if k in keep}
 
 

@@ -30,6 +30,7 @@ from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
 from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.common.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
 from lerobot_flowpolicies.common.rotations import matrix_to_quaternion
+from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
     ACTION_PER_ARM,
     EE_POSE_PER_ARM,
@@ -96,17 +97,6 @@ def depth_to_feature_grid(depth: Tensor, intrinsics: Tensor, size: tuple[int, in
     k[..., 1, 1] = intrinsics[..., 1, 1] / sy
     k[..., 1, 2] = (intrinsics[..., 1, 2] - (sy - 1) / 2) / sy
     return pooled, k
-
-
-def smooth_positions(action: Tensor, previous: Tensor | None, alpha: float, per_arm: int) -> Tensor:
-    """(B, arms * per_arm) action with each arm's xyz moved ``alpha`` of the way from ``previous``'s;
-    rotations and grippers pass through (an average of quaternions would leave the unit sphere)."""
-    if previous is None:
-        return action
-    arms = action.reshape(*action.shape[:-1], -1, per_arm).clone()
-    prev_xyz = previous.reshape(*previous.shape[:-1], -1, per_arm)[..., :3]
-    arms[..., :3] = prev_xyz + alpha * (arms[..., :3] - prev_xyz)
-    return arms.reshape(action.shape)
 
 
 def integrate_delta_positions(start_xyz: Tensor, deltas: Tensor, scale: float) -> Tensor:
@@ -570,6 +560,10 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
         self._ee_queue: deque = deque(maxlen=self.config.n_obs_steps)
         self._action_queue: deque = deque(maxlen=self.config.n_action_steps)
         self._last_action: Tensor | None = None
+        self._ensembler = None
+        if self.config.temporal_ensemble_coeff is not None:
+            self._ensembler = ChunkEnsembler(self.config.temporal_ensemble_coeff, ACTION_PER_ARM[self.model.mode],
+                                             quaternions=self.model.mode == "ee_quat")
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         return self.model.compute_loss(batch)
@@ -592,8 +586,11 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
         if not self._action_queue:
             chunk_batch = dict(batch)
             chunk_batch[keys.OBS_EE_POSE] = torch.stack(list(self._ee_queue), dim=1)
-            actions = self.predict_action_chunk(chunk_batch, noise=noise)[:, : self.config.n_action_steps]
-            self._action_queue.extend(actions.transpose(0, 1))
+            chunk = self.predict_action_chunk(chunk_batch, noise=noise)
+            if self._ensembler is not None:
+                self._ensembler.add_chunk(chunk)
+                chunk = torch.stack([self._ensembler.pop() for _ in range(self.config.n_action_steps)], dim=1)
+            self._action_queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
         action = self._action_queue.popleft()
         if self.config.action_smoothing is not None:
             action = smooth_positions(action, self._last_action, self.config.action_smoothing,
