@@ -206,6 +206,9 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
             policy = draccus.parse(config_class=FlowMatchActor3DConfig,
                                    args=["--" + a.removeprefix("--policy.") for a in cfg.eval_args])
             assert (policy.temporal_ensemble_coeff, policy.n_action_steps, policy.action_smoothing) == (0.01, 4, 0.3)
+        if path.stem == "cpu-aloha-ee-continuous-dart-baselines":  # LeRobot's policies on the 3dfa rows' demos
+            assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
+            assert env.control == "ee" and cfg.policies == ["act_cpu", "diffusion_cpu"] and not cfg.eval_args
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
