@@ -14,7 +14,8 @@ QUAT = slice(3, 7)  # per-arm layout of ee_quat actions: xyz, quaternion wxyz, g
 
 def smooth_positions(action: Tensor, previous: Tensor | None, alpha: float, per_arm: int) -> Tensor:
     """(B, arms * per_arm) action with each arm's xyz moved ``alpha`` of the way from ``previous``'s;
-    rotations and grippers pass through (an average of quaternions would leave the unit sphere)."""
+    rotations and grippers pass through (the scatter that drops the cube is in the positions, and a lag
+    on the gripper would delay every grasp)."""
     if previous is None:
         return action
     arms = action.reshape(*action.shape[:-1], -1, per_arm).clone()
