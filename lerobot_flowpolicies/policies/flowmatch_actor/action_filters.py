@@ -39,7 +39,6 @@ class ChunkEnsembler:
 
     def reset(self) -> None:
         self._mean: Tensor | None = None  # (B, steps still ahead, D)
-        self._weight_sum: Tensor | None = None  # (steps,)
         self._count: Tensor | None = None  # (steps,) predictions averaged into each step
 
     def __len__(self) -> int:
@@ -47,33 +46,31 @@ class ChunkEnsembler:
 
     def add_chunk(self, chunk: Tensor) -> None:
         """Fold a (B, horizon, D) chunk predicted at the current step into the steps it covers."""
-        chunk = chunk.clone()
         horizon = chunk.shape[1]
-        if self._mean is None or len(self) == 0:
-            self._mean = chunk
-            self._weight_sum = torch.ones(horizon, dtype=chunk.dtype, device=chunk.device)
+        if not len(self):
+            self._mean = chunk.clone()
             self._count = torch.ones(horizon, dtype=torch.long, device=chunk.device)
             return
         n = min(len(self), horizon)
         old, new = self._mean[:, :n], chunk[:, :n]
         if self.quaternions:
             new = self._align_quaternions(new, old)
-        w = torch.exp(-self.coeff * self._count[:n].to(chunk.dtype))
-        ws = self._weight_sum[:n]
+        # A step averaged over k predictions carries weights exp(-coeff * i), i < k; the new one gets i = k.
+        weights = torch.exp(-self.coeff * torch.arange(horizon + 1, dtype=chunk.dtype, device=chunk.device))
+        count = self._count[:n]
+        w, ws = weights[count], weights.cumsum(0)[count - 1]
         mean = (old * ws[None, :, None] + new * w[None, :, None]) / (ws + w)[None, :, None]
         if self.quaternions:
             mean = self._normalise_quaternions(mean)
-        ones = torch.ones(horizon - n, dtype=chunk.dtype, device=chunk.device)
         self._mean = torch.cat([mean, chunk[:, n:]], dim=1)
-        self._weight_sum = torch.cat([ws + w, ones])
-        self._count = torch.cat([self._count[:n] + 1, ones.long()])
+        self._count = torch.cat([count + 1, torch.ones(horizon - n, dtype=torch.long, device=chunk.device)])
 
     def pop(self) -> Tensor:
         """The (B, D) action of the current step; the remaining steps move one step closer."""
         if not len(self):
             raise RuntimeError("ChunkEnsembler.pop() with no predicted step left: add_chunk() first")
         action = self._mean[:, 0]
-        self._mean, self._weight_sum, self._count = self._mean[:, 1:], self._weight_sum[1:], self._count[1:]
+        self._mean, self._count = self._mean[:, 1:], self._count[1:]
         return action
 
     def _arms(self, x: Tensor) -> Tensor:
