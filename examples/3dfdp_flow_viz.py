@@ -17,8 +17,8 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_flowpolicies.common.keys import OBS_POINT_CLOUD, extrinsics_key, intrinsics_key, rgb_key
-from lerobot_flowpolicies.policies.flow_diffusion.flow_viz import (
+from lerobot_flowpolicies.integration.keys import OBS_POINT_CLOUD, extrinsics_key, intrinsics_key, rgb_key
+from lerobot_flowpolicies.tools.flow_viz import (
     endpoint_error_mm,
     predict_flow_for_frame,
     render_flow_overlay,

@@ -5,7 +5,7 @@ import importlib
 REGISTERING_MODULES = (
     "lerobot_flowpolicies.envs.configs",
     "lerobot_flowpolicies.envs.processor_env3d",
-    "lerobot_flowpolicies.common.processor_steps",
+    "lerobot_flowpolicies.integration.processor_steps",
     "lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor",
     "lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor",
     "lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion",
@@ -18,7 +18,7 @@ REGISTERING_MODULES = (
 def register_all() -> None:
     for name in REGISTERING_MODULES:
         importlib.import_module(name)
-    from lerobot_flowpolicies.common import lerobot_patches
+    from lerobot_flowpolicies.integration import lerobot_patches
 
     lerobot_patches.install_dataset_query_patch()
     lerobot_patches.install_resume_rng_patch()

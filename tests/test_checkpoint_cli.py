@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from lerobot_flowpolicies.common.checkpoint_cli import dataset_options, emit_json, int_list, parse_checkpoint_args
+from lerobot_flowpolicies.integration.checkpoint_cli import dataset_options, emit_json, int_list, parse_checkpoint_args
 
 
 def test_parse_checkpoint_args(capsys):

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_flowpolicies.common.config_presets import LR_SCHEDULES
+from lerobot_flowpolicies.integration.config_presets import LR_SCHEDULES
 from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_flowpolicies.common import geometry as g
+from lerobot_flowpolicies.spatial import geometry as g
 
 
 def _kernel():

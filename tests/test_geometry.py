@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_flowpolicies.common import geometry as g
+from lerobot_flowpolicies.spatial import geometry as g
 
 K = torch.tensor([[100.0, 0.0, 49.5], [0.0, 100.0, 39.5], [0.0, 0.0, 1.0]])
 

@@ -5,7 +5,7 @@ import torch.nn.functional as F
 
 
 def test_backbone_nhwc_path_matches_the_default_layout():
-    from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
+    from lerobot_flowpolicies.nn.image_backbones import ImageFeaturePyramid
 
     torch.manual_seed(0)
     net = ImageFeaturePyramid("resnet18", 16, 8, None, 3, use_group_norm=True).eval()

@@ -11,7 +11,7 @@ def _same_samples_as_stock_reader(root, repo_id: str = "local/mw_test"):
     from lerobot.datasets import dataset_reader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_flowpolicies.common import lerobot_patches
+    from lerobot_flowpolicies.integration import lerobot_patches
 
     assert lerobot_patches.install_dataset_query_patch()
     reader = dataset_reader.DatasetReader
@@ -74,7 +74,7 @@ def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-    from lerobot_flowpolicies.common import lerobot_patches
+    from lerobot_flowpolicies.integration import lerobot_patches
     from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
 
     assert lerobot_patches.install_history_keys_patch()

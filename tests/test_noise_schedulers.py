@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
+from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 
 
 def _sample(scheduler, eps_model, steps: int = 20, seed: int = 0) -> tuple[torch.Tensor, float]:

@@ -44,7 +44,7 @@ def test_processors_build_from_a_bare_config(policy_type):
 def test_h3dp_bare_config_processor_converts_the_named_camera():
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_flowpolicies.common.processor_steps import DepthToMetresStep
+    from lerobot_flowpolicies.integration.processor_steps import DepthToMetresStep
 
     def depth_cameras(config):
         pre, _ = make_pre_post_processors(config)

@@ -4,7 +4,7 @@ fixed inputs (self-attention, a fixed context's keys, the stacks 3dfa uses), and
 import pytest
 import torch
 
-from lerobot_flowpolicies.common.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D, RotaryTransformer
+from lerobot_flowpolicies.nn.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D, RotaryTransformer
 
 D, HEADS = 24, 4
 

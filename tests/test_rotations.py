@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_flowpolicies.common.geometry import quaternion_to_matrix
-from lerobot_flowpolicies.common.rotations import matrix_to_quaternion
+from lerobot_flowpolicies.spatial.geometry import quaternion_to_matrix
+from lerobot_flowpolicies.spatial.rotations import matrix_to_quaternion
 from lerobot_flowpolicies.data import experts_aloha as ex
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
-from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
+from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 
 T = 100
 

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from lerobot_flowpolicies.common.unet1d import ConditionalResidualBlock1d, ConditionalUnet1d, SinusoidalPosEmb
+from lerobot_flowpolicies.nn.unet1d import ConditionalResidualBlock1d, ConditionalUnet1d, SinusoidalPosEmb
 
 
 def _net(input_dim=3, cond=5, down_dims=(8, 16), seed=0) -> ConditionalUnet1d:

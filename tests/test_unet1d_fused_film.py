@@ -5,7 +5,7 @@ import copy
 
 import torch
 
-from lerobot_flowpolicies.common.unet1d import ConditionalUnet1d
+from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d
 
 
 def _unet_and_inputs(seed=0):

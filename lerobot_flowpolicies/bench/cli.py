@@ -92,7 +92,7 @@ def cmd_latency(args: list[str]) -> int:
 
 
 def cmd_flow_error(args: list[str]) -> int:
-    from lerobot_flowpolicies.bench.flow_error import run_flow_errors
+    from lerobot_flowpolicies.studies.flow_error import run_flow_errors
     from lerobot_flowpolicies.bench.report import generate
 
     cfg = _parse(FlowErrorConfig, args)

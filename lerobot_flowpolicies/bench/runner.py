@@ -511,7 +511,7 @@ class Bench:
         if resume is not None:
             # An interrupted run (session end, crash, Ctrl-C): continue from its newest checkpoint with
             # LeRobot's own --resume, keeping its plan and budget. For our three policies the resumed run
-            # matches the uninterrupted one (common/lerobot_patches.py, tests/production/test_resume.py);
+            # matches the uninterrupted one (integration/lerobot_patches.py, tests/production/test_resume.py);
             # LeRobot's own policies may differ slightly (their data order restarts at the epoch).
             plan, resumed_from, model = resume
             steps, calibration, budget = plan["steps"], plan["calibration"], plan["budget"]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 
 # Geom groups MuJoCo's renderer draws by default: the ray must see what the camera saw.
 VISIBLE_GEOM_GROUPS = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)

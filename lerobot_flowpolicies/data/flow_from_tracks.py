@@ -10,7 +10,7 @@ turns those lifted tracks into exactly the columns `flowpolicies-record --scene_
     observation.scene_flow.valid          (T_f, M)     1 where step k is known
 
 Tracks: per episode an array (T, N, 2) of pixel coordinates (u along the width, v along the height,
-integer values at pixel centres, the convention of `common/geometry.py`) at the stored image
+integer values at pixel centres, the convention of `spatial/geometry.py`) at the stored image
 resolution, and a visibility array (T, N) (the tracker's occlusion flag). Track a dense set of points
 (e.g. a 30 x 30 grid on the first frame, N = 900): each frame's M query points are chosen among the
 tracks visible there by the farthest point sampling the policy uses on its cloud at inference.
@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_flowpolicies.common import geometry, keys
-from lerobot_flowpolicies.common.calibration import load_calibration_file, parse_calibration
-from lerobot_flowpolicies.common.processor_steps import check_depth_metres
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.spatial.calibration import load_calibration_file, parse_calibration
+from lerobot_flowpolicies.integration.processor_steps import check_depth_metres
 
 log = logging.getLogger(__name__)
 

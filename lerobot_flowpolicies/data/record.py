@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_flowpolicies.common import keys
-from lerobot_flowpolicies.common.calibration import validate_extrinsics, validate_intrinsics
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial.calibration import validate_extrinsics, validate_intrinsics
 from lerobot_flowpolicies.data.experts import ExecutionNoise, make_expert
 from lerobot.envs.configs import EnvConfig
 
@@ -207,7 +207,7 @@ def check_frame(frame: dict, cameras, where: str) -> None:
     """Raise (naming the key) on a frame a policy's preprocessor would reject, before it is written."""
     import torch
 
-    from lerobot_flowpolicies.common.processor_steps import check_depth_metres
+    from lerobot_flowpolicies.integration.processor_steps import check_depth_metres
 
     for key in (keys.OBS_STATE, keys.ACTION, keys.OBS_POINT_CLOUD, keys.OBS_EE_POSE):
         bad = ~np.isfinite(frame[key])

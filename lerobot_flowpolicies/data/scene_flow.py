@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lerobot_flowpolicies.common.geometry import farthest_point_sampling
+from lerobot_flowpolicies.spatial.geometry import farthest_point_sampling
 
 
 def split_poses(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

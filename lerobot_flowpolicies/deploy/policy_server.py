@@ -2,7 +2,7 @@
 
 It runs LeRobot's own `serve` and `PolicyServer` (same flags: --host, --port, --fps,
 --inference_latency, --obs_queue_timeout) after the plugin's patch (`install_policy_server_patch` in
-common/lerobot_patches.py; FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 runs the stock server) has added
+integration/lerobot_patches.py; FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 runs the stock server) has added
 our types to the server's list and made `serve` build `FlowPolicyServer`. Its overrides call
 LeRobot's methods and act only for our types (nothing changes for act, diffusion, ...), where:
 
@@ -305,7 +305,7 @@ def main() -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
     import lerobot_flowpolicies  # noqa: F401  (registers our policy types and processor steps)
-    from lerobot_flowpolicies.common.lerobot_patches import install_policy_server_patch
+    from lerobot_flowpolicies.integration.lerobot_patches import install_policy_server_patch
 
     register_third_party_plugins()  # as LeRobot's robot_client does: other plugins' policies too
     if not install_policy_server_patch():

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 
 FLOW_POLICY_TYPES = ("3dfdp", "3dfa", "h3dp")
 IMAGES_PREFIX = "observation.images."

@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 
-from lerobot_flowpolicies.common.geometry import BACKGROUND_FRACTION  # noqa: E402
+from lerobot_flowpolicies.spatial.geometry import BACKGROUND_FRACTION  # noqa: E402
 
 # MuJoCo cameras look along -z with y up; OpenCV looks along +z with y down.
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])

@@ -9,7 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import PolicyProcessorPipeline
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 
 
 @dataclass

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_flowpolicies.common.geometry import point_cloud_numpy
+from lerobot_flowpolicies.spatial.geometry import point_cloud_numpy
 from lerobot_flowpolicies.envs.cameras import CameraFrame
 
 

@@ -9,7 +9,7 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from lerobot_flowpolicies.common.keys import DEPTH_UNIT_SCALE, depth_key
+from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE, depth_key
 
 
 @dataclass

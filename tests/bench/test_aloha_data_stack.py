@@ -1,12 +1,12 @@
 """The ALOHA data-stack README section is rendered from its JSON, and a partial JSON still renders."""
 
-from lerobot_flowpolicies.bench.aloha_data_stack import readme_section
-from lerobot_flowpolicies.bench.data_stack import update_readme
+from lerobot_flowpolicies.studies.aloha_data_stack import readme_section
+from lerobot_flowpolicies.studies.data_stack import update_readme
 
 
 def _result(**stages):
     return {"date": "2026-12-13", "machine": {"cpu": "Test CPU", "cores": 2}, "commit": "0123456789abcdef",
-            "command": "python -m lerobot_flowpolicies.bench.aloha_data_stack", **stages}
+            "command": "python -m lerobot_flowpolicies.studies.aloha_data_stack", **stages}
 
 
 def test_section_reports_ratio_acceptance_and_recordings():

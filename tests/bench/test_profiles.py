@@ -2,8 +2,8 @@
 
 import torch
 
-from lerobot_flowpolicies.bench.env_profile import interleaved_steps
-from lerobot_flowpolicies.bench.model_profile import module_times, op_profile
+from lerobot_flowpolicies.studies.env_profile import interleaved_steps
+from lerobot_flowpolicies.studies.model_profile import module_times, op_profile
 
 
 class _Denoiser(torch.nn.Module):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_flowpolicies.common.keys import FLOW_DISPLACEMENTS, FLOW_QUERY_POINTS, FLOW_VALID
+from lerobot_flowpolicies.integration.keys import FLOW_DISPLACEMENTS, FLOW_QUERY_POINTS, FLOW_VALID
 from lerobot_flowpolicies.data.flow_from_tracks import TrackError, flow_labels_from_points, lift_tracks
 
 K = np.array([[10.0, 0.0, 2.0], [0.0, 20.0, 1.0], [0.0, 0.0, 1.0]])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 from tests.conftest import run_cli
 
 

@@ -43,7 +43,7 @@ def test_tracked_points_follow_their_bodies_from_the_first_frame():
 
 @pytest.mark.parametrize("mode", ["per_frame", "tracked"])
 def test_recorder_labels_with_per_frame_or_tracked_query_points(mode):
-    from lerobot_flowpolicies.common import keys
+    from lerobot_flowpolicies.integration import keys
     from lerobot_flowpolicies.data.record import _add_scene_flow
 
     rng = np.random.default_rng(0)

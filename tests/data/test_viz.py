@@ -26,7 +26,7 @@ def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path):
 
 def test_viz_says_no_dataset_is_there(tmp_path):
     """A --root without a dataset is named as such (LeRobot would fall back to the Hub, offline)."""
-    from lerobot_flowpolicies.data.viz import check_local_dataset
+    from lerobot_flowpolicies.tools.viz import check_local_dataset
 
     missing = tmp_path / "no_such_dataset"
     proc = run_cli(["flowpolicies-viz", "--repo_id=local/x", f"--root={missing}", f"--output_dir={tmp_path}"],

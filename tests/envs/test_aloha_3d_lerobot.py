@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 from tests.conftest import eval_one_episode, run_cli
 
 ALOHA_SMALL = ["--env.type=aloha_3d", "--env.task=AlohaTransferCube-v0", "--env.image_height=48",

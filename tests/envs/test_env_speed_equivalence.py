@@ -6,7 +6,7 @@ import contextlib
 import numpy as np
 import pytest
 
-from lerobot_flowpolicies.common import geometry as g
+from lerobot_flowpolicies.spatial import geometry as g
 from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
 
 

@@ -13,14 +13,14 @@ from torch import nn
 
 import lerobot_flowpolicies  # noqa: F401  (registers 3dfdp)
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot_flowpolicies.common.keys import (
+from lerobot_flowpolicies.integration.keys import (
     FLOW_DISPLACEMENTS,
     FLOW_QUERY_POINTS,
     FLOW_VALID,
     OBS_POINT_CLOUD,
     OBS_STATE,
 )
-from lerobot_flowpolicies.common.point_encoder import PointNetEncoder, gather_query_features, knn_indices
+from lerobot_flowpolicies.nn.point_encoder import PointNetEncoder, gather_query_features, knn_indices
 from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import (
     FlowDiffusion3DPolicy,
@@ -565,7 +565,7 @@ def test_point_cloud_built_from_depth_when_dataset_has_none():
 
 # -- visualization --------------------------------------------------------------------------
 def test_flow_trajectories_and_renderers(tmp_path):
-    from lerobot_flowpolicies.policies.flow_diffusion.flow_viz import (
+    from lerobot_flowpolicies.tools.flow_viz import (
         endpoint_error_mm,
         flow_trajectories,
         render_flow_overlay,
@@ -589,7 +589,7 @@ def test_flow_trajectories_and_renderers(tmp_path):
     img = render_flow_overlay(np.zeros((64, 64, 3), np.uint8), q, disp, k, ext, gt_displacements=disp,
                               path=tmp_path / "o.png")
     assert (tmp_path / "o.png").is_file() and img.shape[-1] == 3
-    from lerobot_flowpolicies.policies.flow_diffusion.flow_viz import write_flow_rrd
+    from lerobot_flowpolicies.tools.flow_viz import write_flow_rrd
 
     rrd = write_flow_rrd(tmp_path / "f.rrd", q, disp, disp * 0.5, valid, point_cloud=np.random.rand(50, 6))
     assert rrd.stat().st_size > 100
@@ -680,7 +680,7 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
     assert torch.isfinite(actions[0]).all()
 
     # flow prediction error on a recorded episode (what the benchmark reports next to success)
-    from lerobot_flowpolicies.policies.flow_diffusion.flow_eval import flow_endpoint_error
+    from lerobot_flowpolicies.tools.flow_eval import flow_endpoint_error
 
     res = flow_endpoint_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], max_frames=8, batch_size=4)
     # the labels' side by hand from the recorded frames: the valid entries and the zero-motion baseline

@@ -10,8 +10,9 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers 3dfa)
-from lerobot_flowpolicies.common import geometry, keys
-from lerobot_flowpolicies.common.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.nn.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
     FlowMatchActor3DConfig,
     FlowMatchActorInputError,
@@ -160,7 +161,7 @@ def test_rotary_max_frequency_scales_every_angle():
 
 def test_self_attention_stack_with_num_outputs_equals_slicing_the_full_output():
     """The heads keep only the trajectory tokens: skipping the rest in the last layer changes nothing."""
-    from lerobot_flowpolicies.common.rotary3d import RotaryTransformer
+    from lerobot_flowpolicies.nn.rotary3d import RotaryTransformer
 
     torch.manual_seed(0)
     stack = RotaryTransformer(2, 24, 4, 24, dropout=0.0, use_adaln=True, is_self=True).eval()

@@ -13,8 +13,8 @@ import torch
 
 import lerobot_flowpolicies  # noqa: F401  (registers h3dp)
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot_flowpolicies.common.keys import OBS_STATE
-from lerobot_flowpolicies.common.processor_steps import DepthInputError, DepthToMetresStep
+from lerobot_flowpolicies.integration.keys import OBS_STATE
+from lerobot_flowpolicies.integration.processor_steps import DepthInputError, DepthToMetresStep
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
 from lerobot_flowpolicies.policies.h3dp.depth_layering import layer_boundaries, layer_index, layer_masks, layered_input
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
@@ -553,7 +553,7 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
     assert torch.equal(actions[0], actions[1]) and torch.isfinite(actions[0]).all()
 
     # held-out action error by conditioning scale (what the README's h3dp analysis reports)
-    from lerobot_flowpolicies.policies.h3dp.action_eval import held_out_action_error
+    from lerobot_flowpolicies.tools.action_eval import held_out_action_error
 
     res = held_out_action_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], frame_stride=2, max_frames=6,
                                 batch_size=4)

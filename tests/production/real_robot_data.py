@@ -5,7 +5,7 @@ holds, and nothing more: RGB as mp4 video, depth `observation.images.<cam>_depth
 millimetres (0 = no return) flagged `info.is_depth_map`, `observation.state`, `action` (and
 `observation.ee_pose`, which a real arm gets from its forward kinematics). No point cloud, no
 per-frame intrinsics/extrinsics, no flow labels: the camera calibration is written to a separate
-file in the format of `lerobot_flowpolicies.common.calibration`.
+file in the format of `lerobot_flowpolicies.spatial.calibration`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 
 SRC_REPO_ID = "local/mw_test"
 REAL_REPO_ID = "local/real_robot_like"
@@ -112,7 +112,7 @@ def ideal_tracks(src_root: Path, num_tracks: int = 300, visibility_tol_m: float 
     import torch
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_flowpolicies.common import geometry
+    from lerobot_flowpolicies.spatial import geometry
     from lerobot_flowpolicies.data.record import load_recording_meta
     from lerobot_flowpolicies.data.scene_flow import from_body_frame, select_query_points, to_body_frame
 

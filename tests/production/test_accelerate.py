@@ -31,7 +31,7 @@ def test_every_trainable_parameter_gets_a_gradient_from_the_3dfa_backbone():
     """DDP needs no unused-parameter search: the feature pyramid keeps only the path to its output level."""
     import torch
 
-    from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
+    from lerobot_flowpolicies.nn.image_backbones import ImageFeaturePyramid
 
     for stages, stride in ((2, 8), (4, 8), (4, 16), (4, 32), (4, 4)):
         net = ImageFeaturePyramid("resnet18", 16, stride, None, stages, use_group_norm=True)

@@ -19,9 +19,9 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers policies, envs and processor steps)
-from lerobot_flowpolicies.common import keys
-from lerobot_flowpolicies.common.calibration import CalibrationError, load_calibration_file
-from lerobot_flowpolicies.common.processor_steps import DepthInputError, PointCloudFromDepthStep
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial.calibration import CalibrationError, load_calibration_file
+from lerobot_flowpolicies.integration.processor_steps import DepthInputError, PointCloudFromDepthStep
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActorInputError
 from tests.policies import test_flow_diffusion as fdp_t
 from tests.policies import test_flowmatch_actor as fa_t
@@ -209,7 +209,7 @@ def test_fewer_points_than_requested_pads_with_one_warning_and_min_points_is_an_
     cfg = _fdp_config(input_features={**_fdp_features(), keys.depth_key(FDP_CAM): PolicyFeature(FeatureType.VISUAL, (1, h, w))})
     pre = _fdp_pre(cfg)
     obs = {**_fdp_obs(), keys.depth_key(FDP_CAM): torch.full((1, 1, h, w), 1000.0)}
-    with caplog.at_level(logging.WARNING, logger="lerobot_flowpolicies.common.processor_steps"):
+    with caplog.at_level(logging.WARNING, logger="lerobot_flowpolicies.integration.processor_steps"):
         out = pre(dict(obs))
         pre(dict(obs))
     warnings = [r.getMessage() for r in caplog.records if "num_points" in r.getMessage()]

@@ -25,7 +25,7 @@ import lerobot_flowpolicies  # noqa: F401  (registers the policies)
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot_flowpolicies.common.pretrained import (
+from lerobot_flowpolicies.integration.pretrained import (
     CheckpointMismatchError,
     FlowPolicyPretrained,
     training_command,

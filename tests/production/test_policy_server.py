@@ -32,7 +32,7 @@ from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policies and processor steps)
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.deploy.chunks import ObservationHistory, TimestepEnsembler
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import FlowMatchActor3DPolicy
@@ -322,7 +322,7 @@ def test_served_chunks_equal_local_inference_over_an_episode(policy_type, server
 def test_patch_off_switch_leaves_lerobots_server_alone(monkeypatch):
     from lerobot.async_inference import constants
 
-    from lerobot_flowpolicies.common.lerobot_patches import install_policy_server_patch
+    from lerobot_flowpolicies.integration.lerobot_patches import install_policy_server_patch
 
     monkeypatch.setenv("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH", "1")
     before = list(constants.SUPPORTED_POLICIES)

@@ -19,9 +19,9 @@ import pytest
 import torch
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policy types and processor steps)
-from lerobot_flowpolicies.common import keys
-from lerobot_flowpolicies.common.calibration import load_calibration_file
-from lerobot_flowpolicies.common.processor_steps import DepthToMetresStep
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial.calibration import load_calibration_file
+from lerobot_flowpolicies.integration.processor_steps import DepthToMetresStep
 from tests.conftest import run_cli
 from tests.production.real_robot_data import (
     REAL_REPO_ID,

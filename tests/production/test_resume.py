@@ -16,7 +16,7 @@ import torch
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policies and installs the patches)
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot_flowpolicies.common.keys import OBS_POINT_CLOUD, OBS_STATE, depth_key, extrinsics_key, intrinsics_key
+from lerobot_flowpolicies.integration.keys import OBS_POINT_CLOUD, OBS_STATE, depth_key, extrinsics_key, intrinsics_key
 from tests.conftest import run_cli
 from tests.production.record_train import read_step_log, train_args
 
@@ -38,7 +38,7 @@ def test_first_batch_after_a_resume_does_not_shift_the_random_stream(tmp_path):
     from lerobot.utils import utils
     from lerobot.utils.random_utils import save_rng_state
 
-    from lerobot_flowpolicies.common.lerobot_patches import install_resume_rng_patch
+    from lerobot_flowpolicies.integration.lerobot_patches import install_resume_rng_patch
 
     assert install_resume_rng_patch()
     loader = torch.utils.data.DataLoader(list(range(6)), batch_size=2)

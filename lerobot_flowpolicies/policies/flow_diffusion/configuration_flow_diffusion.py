@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
-from lerobot_flowpolicies.common.calibration import resolve_fixed_calibration
-from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
-from lerobot_flowpolicies.common.keys import (
+from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
+from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
+from lerobot_flowpolicies.integration.keys import (
     OBS_POINT_CLOUD,
     OBS_STATE,
     SCENE_FLOW_KEYS,

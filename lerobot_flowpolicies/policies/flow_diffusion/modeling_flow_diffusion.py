@@ -16,9 +16,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 
-from lerobot_flowpolicies.common.ema import EMA, EMAInference
-from lerobot_flowpolicies.common.geometry import farthest_point_sampling, gather_points
-from lerobot_flowpolicies.common.keys import (
+from lerobot_flowpolicies.nn.ema import EMA, EMAInference
+from lerobot_flowpolicies.spatial.geometry import farthest_point_sampling, gather_points
+from lerobot_flowpolicies.integration.keys import (
     FLOW_DISPLACEMENTS,
     FLOW_QUERY_POINTS,
     FLOW_VALID,
@@ -26,10 +26,10 @@ from lerobot_flowpolicies.common.keys import (
     OBS_STATE,
     SCENE_FLOW_KEYS,
 )
-from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
-from lerobot_flowpolicies.common.point_encoder import PointNetEncoder, gather_query_features, knn_indices
-from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
-from lerobot_flowpolicies.common.unet1d import ConditionalUnet1d, SinusoidalPosEmb
+from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
+from lerobot_flowpolicies.nn.point_encoder import PointNetEncoder, gather_query_features, knn_indices
+from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
+from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d, SinusoidalPosEmb
 from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
 
 MISSING_FLOW_HELP = (
@@ -557,7 +557,7 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
             return
         from pathlib import Path
 
-        from lerobot_flowpolicies.policies.flow_diffusion.flow_viz import render_flow_quiver
+        from lerobot_flowpolicies.tools.flow_viz import render_flow_quiver
 
         out_dir = Path(self.config.flow_viz_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ from lerobot.processor import (
 )
 from lerobot.processor.factory import make_policy_processor_pipelines
 
-from lerobot_flowpolicies.common.keys import (
+from lerobot_flowpolicies.integration.keys import (
     FLOW_DISPLACEMENTS,
     FLOW_QUERY_POINTS,
     FLOW_VALID,
@@ -31,7 +31,7 @@ from lerobot_flowpolicies.common.keys import (
     extrinsics_key,
     intrinsics_key,
 )
-from lerobot_flowpolicies.common.processor_steps import (
+from lerobot_flowpolicies.integration.processor_steps import (
     AddBatchDimToCustomKeysStep,
     DepthToMetresStep,
     PointCloudFromDepthStep,

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from lerobot_flowpolicies.common.calibration import resolve_fixed_calibration
-from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
+from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
+from lerobot_flowpolicies.integration import keys
 
 ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
 EE_POSE_PER_ARM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
@@ -91,7 +91,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     trajectory mode here is the authors' own setting for their real ALOHA.
 
     Choices where the paper is silent or where LeRobot differs (documented deviations):
-      - Rotary pairs are laid out per head so each head is exactly relative (see common/rotary3d.py).
+      - Rotary pairs are laid out per head so each head is exactly relative (see nn/rotary3d.py).
       - The flow time t in [0, 1] is embedded as a float at training and inference (the authors' sampler
         casts it to an integer at inference).
       - Scene tokens whose depth is missing, or outside ``scene_bounds_*`` when set, are masked out of
@@ -112,7 +112,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
       - Sampled positions (delta mode: deltas) are clamped to the normalised [-1, 1] box, i.e. the
         demonstrated range plus the margin (``clamp_to_workspace``); the authors do not clamp.
       - LeRobot gives every ``observation.*`` key the same history; ``observation_history_keys`` narrows it to
-        the end-effector pose (the plugin's patch of ``resolve_delta_timestamps``, common/lerobot_patches.py), so
+        the end-effector pose (the plugin's patch of ``resolve_delta_timestamps``, integration/lerobot_patches.py), so
         training reads one RGB-D frame per camera, the one that is encoded, as at inference.
       - Augmentation zooms each camera's RGB-D about its centre and changes its intrinsics with it
         (``augment_zoom_range``, the authors' random affine scale 0.75-1.25 with p 0.8), so a token's 3D point
@@ -179,7 +179,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     scene_sampling_factor: int = 4
     density_knn: int = 8
     # Training-time augmentation: each camera's RGB-D is zoomed about its centre by a factor drawn from
-    # this range, with probability augment_prob, its intrinsics changing with it (common/geometry.py
+    # this range, with probability augment_prob, its intrinsics changing with it (spatial/geometry.py
     # zoom_rgbd). null turns it off.
     augment_zoom_range: list[float] | None = field(default_factory=lambda: [0.75, 1.25])
     augment_prob: float = 0.8
@@ -408,7 +408,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             elif self.calibration is None:
                 raise FlowMatchActorInputError(
                     f"camera {cam!r} has no calibration: expected {calib[0]!r} (3x3) and {calib[1]!r} (4x4 "
-                    "world-from-camera, OpenCV) in the dataset, or --policy.calibration_file (see common/calibration.py)"
+                    "world-from-camera, OpenCV) in the dataset, or --policy.calibration_file (see spatial/calibration.py)"
                 )
         if self.relative_positions and self.resolved_action_mode() == "delta_xyz":
             raise FlowMatchActorInputError(

@@ -21,13 +21,14 @@ from torch import Tensor, nn
 
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from lerobot_flowpolicies.common import geometry, keys
-from lerobot_flowpolicies.common.calibration import parse_calibration
-from lerobot_flowpolicies.common.ema import EMA, EMAInference
-from lerobot_flowpolicies.common.image_backbones import ImageFeaturePyramid
-from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
-from lerobot_flowpolicies.common.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
-from lerobot_flowpolicies.common.rotations import matrix_to_quaternion
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.spatial.calibration import parse_calibration
+from lerobot_flowpolicies.nn.ema import EMA, EMAInference
+from lerobot_flowpolicies.nn.image_backbones import ImageFeaturePyramid
+from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
+from lerobot_flowpolicies.nn.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
+from lerobot_flowpolicies.spatial.rotations import matrix_to_quaternion
 from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from lerobot_flowpolicies.policies.flowmatch_actor.language import (
     InstructionEncoder,
@@ -209,7 +210,7 @@ class FlowMatchActor3DModel(nn.Module):
                 )
 
         if config.noise_model == "ddpm":
-            from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
+            from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 
             # the authors' pair: scaled-linear betas for positions, cosine for rotations; epsilon target
             self.position_scheduler = make_noise_scheduler(

@@ -15,8 +15,8 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
-from lerobot_flowpolicies.common import keys
-from lerobot_flowpolicies.common.processor_steps import (
+from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.integration.processor_steps import (
     AddBatchDimToCustomKeysStep,
     CalibrationCheckStep,
     DepthToMetresStep,

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
-from lerobot_flowpolicies.common.config_presets import SharedPolicyPresets
-from lerobot_flowpolicies.common.keys import DEPTH_UNIT_SCALE, OBS_STATE, depth_key, rgb_key
+from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
+from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE, OBS_STATE, depth_key, rgb_key
 
 LOSS_WEIGHTINGS = ("none", "elbo", "min_snr")  # gamma_t options (noise_intervals.timestep_loss_weights)
 
@@ -118,7 +118,7 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
             scales); multi-scale quantization and its loss stay.
         state_feature_dim: proprio MLP (Linear, Mish, Linear) of the n_obs_steps stacked states.
         down_dims / kernel_size / n_groups / diffusion_step_embed_dim: the FiLM-conditioned 1D U-Net
-            (common/unet1d.py); (64, 128) gives ~2.1M parameters at the defaults (paper: ~2M).
+            (nn/unet1d.py); (64, 128) gives ~2.1M parameters at the defaults (paper: ~2M).
 
     Training: AdamW lr 1e-4, weight decay 1e-6 (paper), betas (0.95, 0.999) and 500 warm-up steps
         (Diffusion Policy / DP3, not in the paper), cosine LR schedule, grad clip 10. use_ema: an EMA of

@@ -17,11 +17,11 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_flowpolicies.common.ema import EMA, EMAInference
-from lerobot_flowpolicies.common.keys import DEPTH_UNIT_SCALE
-from lerobot_flowpolicies.common.noise_schedulers import make_noise_scheduler
-from lerobot_flowpolicies.common.pretrained import FlowPolicyPretrained, PaperInfo
-from lerobot_flowpolicies.common.unet1d import ConditionalUnet1d
+from lerobot_flowpolicies.nn.ema import EMA, EMAInference
+from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE
+from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
+from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
+from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
 from lerobot_flowpolicies.policies.h3dp.depth_layering import layered_input
 from lerobot_flowpolicies.policies.h3dp.layer_encoder import LayeredConvEncoder

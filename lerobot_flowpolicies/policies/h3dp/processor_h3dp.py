@@ -13,7 +13,7 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
-from lerobot_flowpolicies.common.processor_steps import DepthToMetresStep
+from lerobot_flowpolicies.integration.processor_steps import DepthToMetresStep
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from lerobot_flowpolicies.common.distributed import all_reduce_sum_, broadcast_from_main_
+from lerobot_flowpolicies.nn.distributed import all_reduce_sum_, broadcast_from_main_
 
 
 def nearest_code(x: Tensor, codebook: Tensor) -> Tensor:

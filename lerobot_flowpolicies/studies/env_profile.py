@@ -1,6 +1,6 @@
 """Where a 3D env step's time goes, and the step before vs after the speed work (docs/speed.md).
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.bench.env_profile --task=button-press-v3 --steps=40
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.env_profile --task=button-press-v3 --steps=40
 
 "before" is the same env with the pre-speed-work code paths switched back on: depth and segmentation
 rendered in the multisampled RGB context (``CameraRig.plain_depth_context=False``) and farthest point
@@ -8,7 +8,7 @@ sampling through the numpy loop (``geometry.numpy_fps_loop``); tests/envs/test_e
 shows both emit the same bytes. The two envs (and LeRobot's stock env with ``--stock``) are stepped
 interleaved, in the same process, with the same actions, so their ratio holds on a loaded machine
 where absolute times do not. Prints one JSON object; ``--out`` also writes it (never a committed
-results file: the data-stack table is `bench/data_stack.py`'s).
+results file: the data-stack table is `studies/data_stack.py`'s).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def make_env(env_type: str, task: str, reference: bool, segmentation: bool = Fal
 
 
 def _fps_mode(reference: bool):
-    from lerobot_flowpolicies.common import geometry
+    from lerobot_flowpolicies.spatial import geometry
 
     return geometry.numpy_fps_loop() if reference else contextlib.nullcontext()
 
@@ -53,7 +53,7 @@ def breakdown(env, actions: np.ndarray, reference: bool) -> dict:
     """Median milliseconds of each part of a step, measured on the states the actions reach."""
     import torch
 
-    from lerobot_flowpolicies.common import geometry as g
+    from lerobot_flowpolicies.spatial import geometry as g
 
     parts: dict[str, list[float]] = {}
 
@@ -155,7 +155,7 @@ def main(argv=None):
         "breakdown_before": breakdown(make_env(args.env, args.task, reference=True), actions, reference=True),
         "machine": machine_info(),
         "load_average": os.getloadavg(),
-        "command": "python -m lerobot_flowpolicies.bench.env_profile " + " ".join(argv or []),
+        "command": "python -m lerobot_flowpolicies.studies.env_profile " + " ".join(argv or []),
     }
     if args.stock:
         out["stock_over_after"] = round(steps["stock"]["mean_ms"] / steps["after"]["mean_ms"], 3)

@@ -115,7 +115,7 @@ def render_flow_overlay(
     exaggerate: float = 1.0,
 ) -> np.ndarray:
     """Project query trajectories into the RGB frame (H, W, 3 uint8 or [0, 1] float); returns the image."""
-    from lerobot_flowpolicies.common.geometry import project_points
+    from lerobot_flowpolicies.spatial.geometry import project_points
 
     img = np.asarray(rgb)
     if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:
@@ -172,7 +172,7 @@ def predict_flow_for_frame(policy, preprocessor, frame: dict, seed: int | None =
     the recorder's query points instead (the same FPS rule, so they coincide when the cloud is the
     recorded one). Returns query_points (M, 3), pred (T_f, M, 3), gt (T_f, M, 3), valid (T_f, M), metres.
     """
-    from lerobot_flowpolicies.common.keys import FLOW_DISPLACEMENTS
+    from lerobot_flowpolicies.integration.keys import FLOW_DISPLACEMENTS
 
     if not policy.config.use_flow:
         raise ValueError("this 3dfdp policy was trained with use_flow=false: it predicts no flow")

@@ -4,7 +4,7 @@ modes (recording throughput, a load through LeRobot's own ``LeRobotDataset``, sc
 accuracy). Writes ``docs/results/aloha_data_stack.json`` and the section of docs/data-stack.md between
 ``<!-- aloha-data:start -->`` and ``<!-- aloha-data:end -->``.
 
-    python -m lerobot_flowpolicies.bench.aloha_data_stack
+    python -m lerobot_flowpolicies.studies.aloha_data_stack
 
 The datasets are recorded by the harness itself (protocols ``cpu-aloha-ee`` / ``cpu-aloha-joint``), so
 the benchmark runs reuse them; a stage whose dataset exists is not recorded again, and the JSON is
@@ -30,7 +30,7 @@ PROTOCOLS = {c: configs_root() / "protocols" / f"cpu-aloha-{c}.json" for c in CO
 
 def step_time(task: str, steps: int) -> dict:
     """One 240x320 camera, RGB-D + 1024-point cloud, vs the stock env's default rendering, same process."""
-    from lerobot_flowpolicies.bench.env_step_time import aloha_3d_step_ms, stock_aloha_step_ms
+    from lerobot_flowpolicies.studies.env_step_time import aloha_3d_step_ms, stock_aloha_step_ms
 
     ours = aloha_3d_step_ms(task, steps, warmup=5, height=240, width=320, num_points=1024, camera="top")
     stock = stock_aloha_step_ms(task, steps, warmup=5)
@@ -84,7 +84,7 @@ def lerobot_check(recording: dict, out_dir: Path) -> dict:
     import time
 
     from lerobot_flowpolicies.bench.subproc import executable
-    from lerobot_flowpolicies.common import keys
+    from lerobot_flowpolicies.integration import keys
 
     info = json.loads((Path(recording["root"]) / "meta" / "info.json").read_text())
     h, w, _ = info["features"][keys.rgb_key("top")]["shape"]
@@ -167,8 +167,8 @@ def readme_section(result: dict) -> str:
 
 def main(argv=None):
     """Runs every stage (reusing recorded datasets); ``--readme_only`` re-renders from the saved JSON."""
-    from lerobot_flowpolicies.bench.aloha_expert_acceptance import acceptance
-    from lerobot_flowpolicies.bench.data_stack import start_stack_run, update_readme
+    from lerobot_flowpolicies.studies.aloha_expert_acceptance import acceptance
+    from lerobot_flowpolicies.studies.data_stack import start_stack_run, update_readme
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default=",".join(TASKS))
@@ -183,7 +183,7 @@ def main(argv=None):
     p.add_argument("--redo", default="", help="comma-separated stages to measure again, e.g. step_time")
     p.add_argument("--readme_only", action="store_true")
     args, result = start_stack_run(p, argv, readme_section, "aloha-data", "aloha_data_stack",
-                                   "lerobot_flowpolicies.bench.aloha_data_stack")
+                                   "lerobot_flowpolicies.studies.aloha_data_stack")
     if result is None:
         return
     results = Path(args.results)

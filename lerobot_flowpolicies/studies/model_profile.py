@@ -1,6 +1,6 @@
 """Where a policy's chunk and training step spend their time (docs/speed.md), ours against LeRobot's diffusion.
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.bench.model_profile \\
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.model_profile \\
         --policies=diffusion_cpu,3dfa_cpu,3dfdp_cpu,h3dp_cpu_sample --work_dir=outputs/speed
 
 Per policy, on the same observations and dataset as ``flowpolicies-bench latency`` (it reuses its set-up):
@@ -145,7 +145,7 @@ def main(argv=None):
     peak = lat.matmul_peak_gflops()
     result = {"task": args.task, "num_threads": torch.get_num_threads(), "matmul_peak_gflop_per_s": round(peak, 2),
               "cpu_bf16": lat.cpu_bf16_support(), "machine": machine_info(), "load_average": os.getloadavg(),
-              "command": "python -m lerobot_flowpolicies.bench.model_profile " + " ".join(argv or []), "policies": {}}
+              "command": "python -m lerobot_flowpolicies.studies.model_profile " + " ".join(argv or []), "policies": {}}
     for spec in specs:
         preset = resolve_preset(spec)
         view, _ = bench.training_view(ds, preset)

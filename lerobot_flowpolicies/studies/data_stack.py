@@ -2,7 +2,7 @@
 acceptance, recording throughput and scene-flow label accuracy. Writes `docs/results/data_stack.json` and the
 section of docs/data-stack.md between `<!-- data:start -->` and `<!-- data:end -->`.
 
-    python -m lerobot_flowpolicies.bench.data_stack --out_dir=outputs/data_stack
+    python -m lerobot_flowpolicies.studies.data_stack --out_dir=outputs/data_stack
 
 Both envs are stepped in the same process with the same actions and seed, so the ratio holds on
 a noisy shared machine even where absolute times do not.
@@ -165,7 +165,7 @@ def main(argv=None):
     p.add_argument("--out_dir", default="outputs/data_stack")
     p.add_argument("--results", default=str(REPO_ROOT / "docs/results/data_stack.json"))
     p.add_argument("--readme_only", action="store_true")
-    args, result = start_stack_run(p, argv, readme_section, "data", "data_stack", "lerobot_flowpolicies.bench.data_stack")
+    args, result = start_stack_run(p, argv, readme_section, "data", "data_stack", "lerobot_flowpolicies.studies.data_stack")
     if result is None:
         return
     tasks = result["tasks"]

@@ -3,7 +3,7 @@
 Both envs run in the same process, on the same task, from the same seed, holding the start pose,
 so the ratio is comparable even on a noisy shared machine (absolute times are not):
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.bench.env_step_time --steps=50
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.env_step_time --steps=50
 
 The ``aloha_3d`` step is broken down into physics, rendering (RGB + depth of the emitted camera)
 and point-cloud construction (unprojection, crop, farthest-point sampling) to show where time goes.
@@ -43,7 +43,7 @@ def stock_aloha_step_ms(task: str, steps: int, warmup: int) -> float:
 
 
 def aloha_3d_step_ms(task: str, steps: int, warmup: int, height: int, width: int, num_points: int, camera: str) -> dict:
-    from lerobot_flowpolicies.common.geometry import point_cloud_numpy
+    from lerobot_flowpolicies.spatial.geometry import point_cloud_numpy
     from lerobot_flowpolicies.envs.configs import Aloha3DEnvConfig
 
     cfg = Aloha3DEnvConfig(task=task, cameras=[camera], image_height=height, image_width=width, num_points=num_points)

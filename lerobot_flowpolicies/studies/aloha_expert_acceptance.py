@@ -2,7 +2,7 @@
 
 Physics only (no rendering), so it is cheap:
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.bench.aloha_expert_acceptance \
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.aloha_expert_acceptance \
         --num_seeds=100 --tasks AlohaTransferCube-v0 AlohaInsertion-v0 --controls ee joint
 
 ``ee``: the expert drives the mocaps directly. ``joint``: the expert replays, in the joint env,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_flowpolicies.common import keys
+from lerobot_flowpolicies.integration import keys
 
 
 @dataclass

@@ -1,6 +1,6 @@
 r"""Held-out action error of a trained h3dp checkpoint, by which visual scale conditions the denoiser.
 
-    python -m lerobot_flowpolicies.policies.h3dp.action_eval CKPT --dataset.root=DIR \
+    python -m lerobot_flowpolicies.tools.action_eval CKPT --dataset.root=DIR \
         --dataset.repo_id=local/x [--episodes=0,1] [--frame_stride=3] [--max_frames=400] [--batch_size=64] [--seed=0] \
         [--weights=ema|online]
 
@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from lerobot.utils.constants import ACTION
 
-from lerobot_flowpolicies.common.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
+from lerobot_flowpolicies.integration.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
 
 SCALE_MODES = ("hierarchical", "finest", "coarsest")
 WEIGHTS = ("ema", "online")

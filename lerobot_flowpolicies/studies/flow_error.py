@@ -37,7 +37,7 @@ def flow_error_path(cfg: FlowErrorConfig, run: RunSpec) -> Path:
 
 
 def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
-    from lerobot_flowpolicies.policies.flow_diffusion.flow_eval import flow_endpoint_error
+    from lerobot_flowpolicies.tools.flow_eval import flow_endpoint_error
 
     bench = Bench(cfg)
     run_id = run.run_id(cfg.name)

@@ -1,6 +1,6 @@
 r"""Flow prediction error of a trained 3dfdp checkpoint on recorded episodes (mean end-point error, mm).
 
-    python -m lerobot_flowpolicies.policies.flow_diffusion.flow_eval CKPT --dataset.root=DIR \
+    python -m lerobot_flowpolicies.tools.flow_eval CKPT --dataset.root=DIR \
         --dataset.repo_id=local/x --episodes=8,9 [--max_frames=400] [--batch_size=32] [--seed=0] \
         [--plan_sources=true]
 
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import torch
 
-from lerobot_flowpolicies.common.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
-from lerobot_flowpolicies.common.keys import FLOW_DISPLACEMENTS, FLOW_VALID, SCENE_FLOW_KEYS
+from lerobot_flowpolicies.integration.checkpoint_cli import dataset_options, emit_json, parse_checkpoint_args
+from lerobot_flowpolicies.integration.keys import FLOW_DISPLACEMENTS, FLOW_VALID, SCENE_FLOW_KEYS
 
 
 @torch.no_grad()

@@ -14,15 +14,15 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from lerobot_flowpolicies.common import geometry
-from lerobot_flowpolicies.common.calibration import (
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.spatial.calibration import (
     CalibrationError,
     parse_calibration,
     resolve_fixed_calibration,
     validate_extrinsics,
     validate_intrinsics,
 )
-from lerobot_flowpolicies.common.keys import (
+from lerobot_flowpolicies.integration.keys import (
     DEPTH_UNIT_SCALE,
     OBS_POINT_CLOUD,
     depth_key,
@@ -183,7 +183,7 @@ class PointCloudFromDepthStep(ObservationProcessorStep):
     Uses the same geometry function as the envs and the recorder, so a cloud built here equals the
     one recorded. Calibration comes from the observation (`observation.intrinsics.<cam>`,
     `observation.extrinsics.<cam>`), else from ``calibration`` / ``calibration_file`` (see
-    common/calibration.py for the format). Skipped when the observation already has a cloud.
+    spatial/calibration.py for the format). Skipped when the observation already has a cloud.
     """
 
     cameras: list[str] = field(default_factory=list)
