@@ -4,7 +4,7 @@ Why at start-up: LeRobot's own dataset tools (``lerobot-edit-dataset``) never im
 installed when ``lerobot_flowpolicies`` is imported would not reach them. This module is stdlib only
 and does nothing until ``datasets.features.features`` is imported; then it applies
 `fix_pandas_array_dtype` (three upstream bugs, see there). The same fix is installed on plugin import
-(``lerobot_flowpolicies.common.lerobot_patches.install_pandas_array_patch``) for installs without the
+(``lerobot_flowpolicies.integration.lerobot_patches.install_pandas_array_patch``) for installs without the
 ``.pth``. FLOWPOLICIES_DISABLE_PANDAS_ARRAY_PATCH=1 turns both off.
 """
 
