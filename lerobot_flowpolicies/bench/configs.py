@@ -162,7 +162,7 @@ class QuickstartConfig:
     env: str = "metaworld_3d"
     task: str = "drawer-open-v3"
     n_demos: int = 10
-    train_steps: int = 500
+    train_steps: int = 350
     batch_size: int = 16  # 3dfa_cpu's own; a preset's `train.batch_size` wins over it
     log_freq: int = 10
     n_eval_episodes: int = 10
@@ -172,5 +172,9 @@ class QuickstartConfig:
     results_dir: Path | None = None
     device: str = "cpu"
     num_threads: int = 0
+    # Scripted demos in parallel processes (the dataset is the same for any count: seeds are kept in order).
+    record_workers: int = 2
+    # DataLoader workers: decoding the next batch overlaps the training step (the batches are the same).
+    num_workers: int = 1
     # Record, train and evaluate again instead of reusing a finished quickstart in output_dir.
     force: bool = False
