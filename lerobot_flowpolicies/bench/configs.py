@@ -174,7 +174,5 @@ class QuickstartConfig:
     num_threads: int = 0
     # Scripted demos in parallel processes (the dataset is the same for any count: seeds are kept in order).
     record_workers: int = 2
-    # DataLoader workers: decoding the next batch overlaps the training step (the batches are the same).
-    num_workers: int = 1
     # Record, train and evaluate again instead of reusing a finished quickstart in output_dir.
     force: bool = False

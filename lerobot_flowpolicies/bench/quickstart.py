@@ -32,7 +32,7 @@ def run_config(q: QuickstartConfig) -> RunConfig:
         train_steps=q.train_steps, train_wall_s=None, policy_train_steps={label: q.train_steps},
         batch_size=q.batch_size, log_freq=q.log_freq, n_eval_episodes=q.n_eval_episodes,
         eval_seed_start=q.eval_seed_start, device=q.device, num_threads=q.num_threads, work_dir=out,
-        record_workers=q.record_workers, num_workers=q.num_workers,
+        record_workers=q.record_workers,
         results_dir=results_dir(q), report=False,
     )
 

@@ -30,7 +30,7 @@ def test_quickstart_trains_a_fixed_step_count_without_calibration(tmp_path):
     assert (run.preset.label, run.task, cfg.n_eval_episodes, cfg.eval_seed_start) == ("3dfa_cpu", "drawer-open-v3", 10, 100_000)
     assert cfg.train_wall_s is None and bench.wall_budget(run) is None
     assert bench.fixed_steps(run) == q.train_steps == 350
-    assert (cfg.record_workers, cfg.num_workers) == (2, 1)
+    assert cfg.record_workers == 2 and cfg.num_workers == 0
     assert bench.batch_size_for(run) == 16
     assert cfg.name == "quickstart" and cfg.results_dir == tmp_path / "results"
 
