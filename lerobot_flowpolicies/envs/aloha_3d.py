@@ -29,6 +29,7 @@ from gymnasium import spaces  # noqa: E402
 from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
+from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 
 DT = 0.02  # 50 Hz control, as gym-aloha
 STATE_DIM = 14
@@ -100,6 +101,7 @@ class Aloha3DEnv(gym.Env):
         visualization_height: int = 480,
         visualization_width: int = 640,
         segmentation: bool = False,
+        video_frames: str = "observation",
         antialias: bool = False,
         mocap_markers: bool = True,
         top_fovy: float | None = None,
@@ -120,6 +122,7 @@ class Aloha3DEnv(gym.Env):
         self.bounds = point_cloud_bounds
         self.render_mode = render_mode
         self.visualization_size = (visualization_height, visualization_width)
+        self.video_frames = check_video_frames(video_frames)
         self.segmentation = segmentation
         self._max_episode_steps = episode_length
         self._model = None
@@ -394,6 +397,8 @@ class Aloha3DEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         self._ensure_env()
+        if self.video_frames == "observation" and self.last_frames is not None:
+            return self.last_frames[self.cameras[0]].rgb.copy()
         if self._viz_rig is None:
             h, w = self.visualization_size
             self._viz_rig = CameraRig(self._model, [self.cameras[0]], h, w)

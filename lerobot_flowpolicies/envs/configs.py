@@ -11,6 +11,17 @@ from lerobot.processor import PolicyProcessorPipeline
 
 from lerobot_flowpolicies.integration import keys
 
+# What `render()` (LeRobot's eval videos) returns: the first camera's RGB frame of the last observation,
+# at no cost, or a second render pass at the visualization size, which costs about as much as the
+# observation itself in software GL and so doubles an evaluation episode's time.
+VIDEO_FRAMES = ("observation", "render")
+
+
+def check_video_frames(value: str, where: str = "video_frames") -> str:
+    if value not in VIDEO_FRAMES:
+        raise ValueError(f"{where}: expected one of {VIDEO_FRAMES}, got {value!r}")
+    return value
+
 
 @dataclass
 class Env3DConfig(EnvConfig):
@@ -28,7 +39,10 @@ class Env3DConfig(EnvConfig):
     # Workspace crop of the point cloud, world metres.
     point_cloud_bounds_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, 0.0])
     point_cloud_bounds_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
-    # Size of `render()` frames (eval videos).
+    # Eval videos (`render()`): "observation" shows the first camera's frames the policy saw, for free;
+    # "render" draws a second pass at the visualization size below (about as dear as the observation).
+    video_frames: str = "observation"
+    # Size of `render()` frames with video_frames="render".
     visualization_height: int = 256
     visualization_width: int = 256
 
@@ -46,6 +60,7 @@ class Env3DConfig(EnvConfig):
             "episode_length": self.episode_length,
             "visualization_height": self.visualization_height,
             "visualization_width": self.visualization_width,
+            "video_frames": self.video_frames,
         }
 
     def _build_features(self):
@@ -109,6 +124,7 @@ class MetaWorld3DEnvConfig(Env3DConfig):
     ee_pose_dim: int = 8
 
     def __post_init__(self):
+        check_video_frames(self.video_frames, "metaworld_3d --env.video_frames")
         if self.task is not None:  # fail at parse time with the valid names, not when the envs are built
             from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
 
@@ -179,6 +195,7 @@ class Aloha3DEnvConfig(Env3DConfig):
         from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CAMERAS, ALOHA_CONTROL_MODES, aloha_task_spec
 
         self.task = aloha_task_spec(self.task).name
+        check_video_frames(self.video_frames, "aloha_3d --env.video_frames")
         if self.control not in ALOHA_CONTROL_MODES:
             raise ValueError(f"aloha_3d --env.control must be one of {ALOHA_CONTROL_MODES}, got {self.control!r}")
         unknown = [c for c in self.cameras if c not in ALOHA_CAMERAS]

@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from lerobot_flowpolicies.envs.cameras import CameraRig
+from lerobot_flowpolicies.envs.configs import check_video_frames
 from lerobot_flowpolicies.envs.observation import camera_observation
 from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
 
@@ -44,6 +45,7 @@ class MetaWorld3DEnv(gym.Env):
         visualization_height: int = 256,
         visualization_width: int = 256,
         segmentation: bool = False,
+        video_frames: str = "observation",
     ):
         super().__init__()
         tables = metaworld_task_tables()
@@ -60,6 +62,7 @@ class MetaWorld3DEnv(gym.Env):
         self.bounds = point_cloud_bounds
         self.render_mode = render_mode
         self.visualization_size = (visualization_height, visualization_width)
+        self.video_frames = check_video_frames(video_frames)
         self.segmentation = segmentation
         self._max_episode_steps = episode_length
         self._env = None
@@ -183,6 +186,8 @@ class MetaWorld3DEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         self._ensure_env()
+        if self.video_frames == "observation" and self.last_frames is not None:
+            return self.last_frames[self.cameras[0]].rgb.copy()
         if self._viz_rig is None:
             h, w = self.visualization_size
             self._viz_rig = CameraRig(

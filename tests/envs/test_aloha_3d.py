@@ -42,7 +42,7 @@ def test_observation_keys_shapes_dtypes(joint_env):
     ids = joint_env.last_point_body_ids
     assert ids.shape == (128,) and ids.dtype == np.int64
     assert joint_env.model.body("box").id in set(ids.tolist())  # the cube is in the cropped cloud
-    assert joint_env.render().shape == (480, 640, 3)
+    np.testing.assert_array_equal(joint_env.render(), obs["pixels"]["top"])  # eval videos: the policy's frames
     assert "cube" in joint_env.task_description
 
 

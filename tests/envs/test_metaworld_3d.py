@@ -35,8 +35,30 @@ def test_observation_contract(env):
     lo, hi = env.bounds
     assert (obs["point_cloud"][:, :3] >= np.array(lo) - 1e-6).all()
     assert (obs["point_cloud"][:, :3] <= np.array(hi) + 1e-6).all()
-    assert env.render().shape == (256, 256, 3)
+    np.testing.assert_array_equal(env.render(), obs["pixels"]["corner2"])  # eval videos: the policy's frames
     assert env.task_description == metaworld_task_tables().descriptions["drawer-open-v3"]
+
+
+def test_video_frames_from_a_second_render_pass_leave_observations_alone():
+    """video_frames="render" draws eval-video frames at the visualization size in their own pass; the
+    observations stay byte-identical to the default's, so switching the option cannot move a success rate."""
+    kwargs = dict(task="drawer-open-v3", image_height=32, image_width=32, num_points=64)
+    plain = MetaWorld3DEnvConfig(**kwargs).make_single_env()
+    drawn = MetaWorld3DEnvConfig(**kwargs, video_frames="render", visualization_height=48,
+                                 visualization_width=40).make_single_env()
+    a, _ = plain.reset(seed=5)
+    b, _ = drawn.reset(seed=5)
+    action = np.array([0.3, -0.2, 0.1, 0.5], dtype=np.float32)
+    for _ in range(3):
+        assert plain.render().shape == (32, 32, 3) and drawn.render().shape == (48, 40, 3)
+        for key in ("point_cloud", "depth.corner2", "agent_pos"):
+            np.testing.assert_array_equal(a[key], b[key])
+        np.testing.assert_array_equal(a["pixels"]["corner2"], b["pixels"]["corner2"])
+        a, *_ = plain.step(action)
+        b, *_ = drawn.step(action)
+    with pytest.raises(ValueError, match=r"metaworld_3d --env.video_frames: expected one of \('observation', "
+                                         r"'render'\), got 'rgb'"):
+        MetaWorld3DEnvConfig(task="drawer-open-v3", video_frames="rgb")
 
 
 def test_hand_projects_onto_its_pixels(env):
