@@ -6,7 +6,6 @@ here is raised, never swallowed (LeRobot's plugin discovery would otherwise hide
 """
 
 from lerobot_flowpolicies._registry import register_all
-
-__version__ = "0.1.0"
+from lerobot_flowpolicies._version import __version__ as __version__
 
 register_all()

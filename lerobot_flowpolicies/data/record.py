@@ -32,8 +32,8 @@ from lerobot_flowpolicies.data.experts import ExecutionNoise, make_expert
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+from lerobot_flowpolicies.integration.recording import RECORDING_META, env_config_from_recording
 
-RECORDING_META = "meta/flowpolicies_recording.json"
 FLOW_QUERY_POINTS_MODES = ("per_frame", "tracked")  # the 3dfdp policy's query_points values
 
 
@@ -357,13 +357,6 @@ def load_recording_meta(root: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: was this dataset written by flowpolicies-record?")
     return json.loads(path.read_text())
-
-
-def env_config_from_recording(meta: dict) -> EnvConfig:
-    """The env config that recorded ``meta``; fields this version no longer has are dropped."""
-    cls = EnvConfig.get_choice_class(meta["env"])
-    fields = {k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}
-    return cls(**fields)
 
 
 def env_from_recording(meta: dict):

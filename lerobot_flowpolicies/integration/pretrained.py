@@ -28,6 +28,9 @@ import draccus
 import torch
 from safetensors import safe_open
 
+from lerobot_flowpolicies._version import __version__
+from lerobot_flowpolicies.integration.recording import RECORDING_META, env_config_from_recording
+
 if TYPE_CHECKING:
     from huggingface_hub import ModelCard
     from lerobot.configs.train import TrainPipelineConfig
@@ -231,9 +234,6 @@ def _eval_env_args(cfg: TrainPipelineConfig | None, dataset_meta: LeRobotDataset
         return " ".join(shlex.quote(a) for a in _env_args(cfg.env))
     root = getattr(dataset_meta, "root", None)
     if root is not None:
-        # lazy: the recorder imports the envs
-        from lerobot_flowpolicies.data.record import RECORDING_META, env_config_from_recording
-
         meta_file = Path(root) / RECORDING_META
         if meta_file.is_file():
             env = env_config_from_recording(json.loads(meta_file.read_text()))
@@ -285,8 +285,6 @@ class FlowPolicyPretrained:
         return card
 
     def _card_section(self, dataset_repo_id, model_type, cfg, dataset_meta) -> str:
-        import lerobot_flowpolicies
-
         paper, cls = self.paper, type(self)
         repo_id = getattr(self.config, "repo_id", None) or "<hf_user>/<policy_repo_id>"
         command, source = training_command(cfg)
@@ -296,7 +294,7 @@ class FlowPolicyPretrained:
         out = [
             f"**`--policy.type={model_type}`**: {paper.title} ({paper.short_authors}, {paper.year}, "
             f"[arXiv:{paper.arxiv_id}]({paper.url})), implemented as a LeRobot plugin "
-            f"(`{PLUGIN_DIST}` {lerobot_flowpolicies.__version__}, class `{cls.__module__}.{cls.__name__}`).",
+            f"(`{PLUGIN_DIST}` {__version__}, class `{cls.__module__}.{cls.__name__}`).",
             "",
             f"- **Policy type:** `{model_type}`",
             f"- **Paper:** [{paper.title}]({paper.url}), {', '.join(paper.authors)} ({paper.year})",
