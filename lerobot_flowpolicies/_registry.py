@@ -1,4 +1,8 @@
-"""The one list of modules whose import registers something with LeRobot."""
+"""The one list of modules whose import registers something with LeRobot, and what the plugin wires up.
+
+This is the package's composition root (the top floor, docs/design.md#layers): besides registering,
+it installs the LeRobot patches and hands 3dfdp its flow renderer, a viewer the policy may not import.
+"""
 
 import importlib
 
@@ -19,8 +23,17 @@ def register_all() -> None:
     for name in REGISTERING_MODULES:
         importlib.import_module(name)
     from lerobot_flowpolicies.integration import lerobot_patches
+    from lerobot_flowpolicies.policies.flow_diffusion.flow_viz_hook import install_flow_renderer
 
     lerobot_patches.install_dataset_query_patch()
     lerobot_patches.install_resume_rng_patch()
     lerobot_patches.install_history_keys_patch()
     lerobot_patches.install_pandas_array_patch()
+    install_flow_renderer(render_policy_flow)
+
+
+def render_policy_flow(flow: dict, path, title: str):
+    """`tools.flow_viz.render_policy_flow`, imported at the first drawing (the plugin import stays light)."""
+    from lerobot_flowpolicies.tools.flow_viz import render_policy_flow as render
+
+    return render(flow, path, title)

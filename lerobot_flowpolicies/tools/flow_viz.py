@@ -5,6 +5,7 @@ Flow layout everywhere: query points (M, 3) world metres at frame t, per-step di
 
 - :func:`render_flow_quiver`: 3D view; each query is a dot, its predicted trajectory a line ending
   in an arrow (blue), the ground truth the same in orange; the point cloud as grey context.
+- :func:`render_policy_flow`: the quiver of a 3dfdp policy's last prediction (``--policy.flow_viz_dir``).
 - :func:`render_flow_overlay`: trajectories projected into an RGB frame with the camera's
   intrinsics and world-from-camera extrinsics (OpenCV), the shared ``geometry.project_points``.
 - :func:`flow_trajectories`: (M, T_f + 1, 3) positions, e.g. for ``rr.LineStrips3D``.
@@ -100,6 +101,15 @@ def render_flow_quiver(
     ax.set_zlabel("z (m)")
     ax.legend(loc="upper left", fontsize=7)
     return _finish(plt, fig, path)
+
+
+def render_policy_flow(flow: dict, path: str | Path, title: str) -> np.ndarray:
+    """Batch element 0 of a 3dfdp policy's ``last_flow`` as a quiver PNG: what ``--policy.flow_viz_dir``
+    writes (the package's registration installs this as the policy's flow renderer)."""
+    return render_flow_quiver(
+        flow["query_points"][0].cpu().numpy(), flow["displacements"][0].cpu().numpy(),
+        point_cloud=flow["point_cloud"][0, :, :3].cpu().numpy(), path=path, title=title,
+    )
 
 
 def render_flow_overlay(

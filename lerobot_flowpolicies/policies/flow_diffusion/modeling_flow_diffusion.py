@@ -31,6 +31,7 @@ from lerobot_flowpolicies.nn.point_encoder import PointNetEncoder, gather_query_
 from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d, SinusoidalPosEmb
 from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
+from lerobot_flowpolicies.policies.flow_diffusion.flow_viz_hook import flow_renderer
 
 MISSING_FLOW_HELP = (
     "record the dataset with scene-flow labels (`flowpolicies-record ... --scene_flow=true`), for a real-robot "
@@ -555,16 +556,8 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
         self._flow_viz_count += 1
         if (self._flow_viz_count - 1) % self.config.flow_viz_every:
             return
-        from pathlib import Path
-
-        from lerobot_flowpolicies.tools.flow_viz import render_flow_quiver
-
+        render = flow_renderer()  # the drawing is a viewer's (tools/flow_viz.py), installed from above
         out_dir = Path(self.config.flow_viz_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        f = self.last_flow
-        render_flow_quiver(
-            f["query_points"][0].cpu().numpy(), f["displacements"][0].cpu().numpy(),
-            point_cloud=f["point_cloud"][0, :, :3].cpu().numpy(),
-            path=out_dir / f"flow_{self._flow_viz_count:05d}.png",
-            title=f"3dfdp predicted flow, chunk {self._flow_viz_count}",
-        )
+        render(self.last_flow, out_dir / f"flow_{self._flow_viz_count:05d}.png",
+               f"3dfdp predicted flow, chunk {self._flow_viz_count}")
