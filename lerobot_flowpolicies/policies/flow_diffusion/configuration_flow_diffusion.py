@@ -8,9 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
-from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
-from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
 from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.integration.keys import (
     OBS_POINT_CLOUD,
@@ -20,6 +18,7 @@ from lerobot_flowpolicies.integration.keys import (
     intrinsics_key,
     rgb_key,
 )
+from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
 
 ACTION_FLOW_SOURCES = ("ground_truth", "predicted", "schedule")
 FLOW_NORMALIZATIONS = ("quantile", "max_abs", "constant")
@@ -207,22 +206,11 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     clip_sample: bool = True
     clip_sample_range: float = 1.0
 
-    # -- EMA ---------------------------------------------------------------------------------
-    use_ema: bool = True
-    ema_power: float = 0.75
+    # -- EMA: use_ema, ema_power, ema_max_decay and the optimizer / LR-schedule fields are the shared ones
+    # (integration/config_presets.py), whose defaults are the paper's; the rest of DP3's EMAModel schedule:
     ema_inv_gamma: float = 1.0
     ema_min_decay: float = 0.0
-    ema_max_decay: float = 0.9999
     ema_update_after_step: int = 0
-
-    # -- optimizer (paper) ----------------------------------------------------------------------
-    optimizer_lr: float = 1e-4
-    optimizer_betas: tuple[float, float] = (0.95, 0.999)
-    optimizer_eps: float = 1e-8
-    optimizer_weight_decay: float = 1e-6
-    optimizer_grad_clip_norm: float = 10.0
-    scheduler_name: str = "cosine"
-    scheduler_warmup_steps: int = 500
 
     # -- visualization ------------------------------------------------------------------------
     flow_viz_dir: str | None = None

@@ -9,11 +9,10 @@ import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig
 
-from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
-from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets, policy_defaults
+from lerobot_flowpolicies.spatial.calibration import resolve_fixed_calibration
 
 ACTION_MODES = ("auto", "delta_xyz", "ee_quat", "ee_6d")
 EE_POSE_PER_ARM = 8  # xyz (3) + quaternion wxyz (4) + gripper opening (1)
@@ -27,6 +26,15 @@ class FlowMatchActorInputError(ValueError):
 
 @PreTrainedConfig.register_subclass("3dfa")
 @dataclass
+# The authors' optimiser (AdamW, constant LR, clip 10) and EMA (their optional --use_ema, off in all their
+# scripts, warm-up power 2/3); the other shared fields (integration/config_presets.py) keep their defaults.
+@policy_defaults(
+    optimizer_betas=(0.9, 0.95),
+    optimizer_weight_decay=1e-10,
+    scheduler_name=None,
+    use_ema=False,
+    ema_power=2 / 3,
+)
 class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     """3D FlowMatch Actor: flow matching over end-effector trajectories with a 3D-rotary transformer.
 
@@ -221,23 +229,6 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     gripper_loss_weight: float = 1.0
     mask_loss_for_padding: bool = True
 
-    # Optimiser (the authors': AdamW, constant LR, clip 10).
-    optimizer_lr: float = 1e-4
-    optimizer_betas: tuple[float, float] = (0.9, 0.95)
-    optimizer_eps: float = 1e-8
-    optimizer_weight_decay: float = 1e-10
-    optimizer_grad_clip_norm: float = 10.0
-    # LR schedule: None = the authors' constant rate; a diffusers schedule name (e.g. "cosine") decays
-    # over ``--steps``. Measured on ALOHA TransferCube (docs/notes.md): cosine lowers the training loss at a
-    # few-epoch budget (pos L1 0.06 vs 0.086) but not closed-loop reward (avg max 0.50 vs 1.22).
-    scheduler_name: str | None = None
-    scheduler_warmup_steps: int = 500
-    # EMA of the weights for inference (the authors' --use_ema, off in all their scripts; their warm-up
-    # 1 - (1 + step) ** (-2/3), capped at 0.9999). Checkpoints then hold both copies; training resumes the online one.
-    use_ema: bool = False
-    ema_power: float = 2 / 3
-    ema_max_decay: float = 0.9999
-
     def __post_init__(self):
         super().__post_init__()
         if self.action_mode not in ACTION_MODES:
@@ -281,11 +272,6 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
         if self.rotary_max_frequency <= 0:
             raise ValueError(f"rotary_max_frequency must be > 0 radians per metre, got {self.rotary_max_frequency}")
-        if not 0 < self.ema_power or not 0 <= self.ema_max_decay < 1:
-            raise ValueError(
-                f"ema_power must be > 0 and ema_max_decay in [0, 1); got ema_power={self.ema_power}, "
-                f"ema_max_decay={self.ema_max_decay}"
-            )
         if self.relative_position_range <= 0:
             raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
         if self.relative_delta_range <= 0:

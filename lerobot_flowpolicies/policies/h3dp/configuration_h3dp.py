@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
-from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_flowpolicies.integration.config_presets import SharedPolicyPresets
 from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE, OBS_STATE, depth_key, rgb_key
@@ -199,20 +198,9 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
     diffusion_loss_weighting: str = "none"  # gamma_t: "none", "elbo" (our reading of the paper's) or "min_snr"
     min_snr_gamma: float = 5.0
 
-    # EMA
-    use_ema: bool = True
-    ema_power: float = 0.75
-    ema_max_decay: float = 0.9999
+    # EMA and training presets: use_ema, ema_power, ema_max_decay and the optimizer / LR-schedule fields are
+    # the shared ones (integration/config_presets.py), with their defaults (see "Training" above).
     ema_copy_restarted_codes: bool = False
-
-    # Training presets
-    optimizer_lr: float = 1e-4
-    optimizer_betas: tuple[float, float] = (0.95, 0.999)
-    optimizer_eps: float = 1e-8
-    optimizer_weight_decay: float = 1e-6
-    optimizer_grad_clip_norm: float = 10.0
-    scheduler_name: str = "cosine"
-    scheduler_warmup_steps: int = 500
 
     def __post_init__(self):
         super().__post_init__()
