@@ -55,7 +55,7 @@ class CameraRig:
     flip_vertical: dict[str, bool] = field(default_factory=dict)  # kept for cameras mounted upside down
     # Depth and segmentation from a second context without multisampling: the same bytes as from the
     # multisampled RGB context (tests/envs/test_env_speed_equivalence.py) without clearing and resolving
-    # its 4x buffer, ~25% of the pass (docs/speed.md). False: one context for all passes.
+    # its 4x buffer, which is part of each pass's cost (docs/speed.md). False: one context for all passes.
     plain_depth_context: bool = True
     _renderer: object | None = None
 

@@ -242,9 +242,9 @@ class ImageFeaturePyramid(nn.Module):
     def forward(self, rgb: Tensor) -> Tensor:
         x = (rgb - self.mean) / self.std
         if x.device.type == "cpu":
-            # oneDNN's convolutions are faster on NHWC input: measured on the 2-core box, a 120x160 chunk's
-            # backbone 27 -> 16 ms at batch 1, a batch-16 training pass 0.91 -> 0.80 s. The weights stay
-            # contiguous (safetensors saves only contiguous tensors), so checkpoints are unchanged.
+            # oneDNN's convolutions are faster on NHWC input, at inference and in training (docs/notes.md).
+            # The weights stay contiguous (safetensors saves only contiguous tensors), so checkpoints are
+            # unchanged.
             x = x.contiguous(memory_format=torch.channels_last)
         feats = self.trunk(x)
         # torchvision FeaturePyramidNetwork.forward's top-down pass, stopped at the returned level

@@ -102,4 +102,5 @@ def gather_query_features(
     flat = (idx + torch.arange(batch, device=idx.device)[:, None, None] * num_points).reshape(-1)
     neighbours = local_features.reshape(batch * num_points, channels).index_select(0, flat)
     neighbours = neighbours.reshape(batch, num_queries, k, channels)
-    return neighbours.max(dim=2).values if pooling == "max" else neighbours.mean(dim=2)  # max(): 2x cheaper backward than amax
+    # max() rather than amax(): its backward is cheaper
+    return neighbours.max(dim=2).values if pooling == "max" else neighbours.mean(dim=2)

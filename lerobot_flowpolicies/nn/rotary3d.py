@@ -101,8 +101,8 @@ class RotaryMultiheadAttention(nn.Module):
     """Multi-head attention whose q/k are rotated by the 3D positions of their tokens."""
 
     # One GEMM for the projections that share an input (q, k, v in self-attention; k, v of a context)
-    # instead of two or three: the same weights, the same outputs, ~8% off a 3dfa chunk on CPU, where
-    # these 120-wide GEMMs are call-overhead bound (docs/speed.md). False: one Linear per projection.
+    # instead of two or three: the same weights, the same outputs, fewer calls on CPU, where these
+    # 120-wide GEMMs are call-overhead bound (docs/speed.md). False: one Linear per projection.
     fuse_projections: bool = True
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0):

@@ -81,8 +81,7 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     motion towards 0) while the margin keeps the fast real motions (the top 1%) unclipped;
     "max_abs" = the largest |min| / |max| (nothing clipped); "constant" = ``flow_scale`` metres
     (0.01 m: a Meta-World hand step is at most ~1 cm), also the fallback without stats. The scale
-    is a model buffer, saved with the weights. Measured on a 3-episode drawer-open-v3 recording:
-    q01/q99 reach 1.1 cm, the true maximum is 1.3 cm (-> scale 1.4 cm).
+    is a model buffer, saved with the weights.
 
     Action generator: a DP-style conditional 1D U-Net (shared ``ConditionalUnet1d``) over the action
     chunk (``horizon`` 16, executes ``n_action_steps`` 8), conditioned by FiLM on global observation

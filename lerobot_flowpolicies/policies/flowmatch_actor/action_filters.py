@@ -1,7 +1,7 @@
 """Inference-time filters on the executed end-effector actions (not in the paper, off by default).
 
-On ALOHA TransferCube the sampled chunks scatter ~1 cm a step around the demonstrated path and shake the
-cube loose (docs/notes.md); both filters trade a little responsiveness for steadier targets.
+On ALOHA TransferCube the sampled chunks scatter from step to step around the demonstrated path and shake
+the cube loose (docs/notes.md); both filters trade a little responsiveness for steadier targets.
 """
 
 from __future__ import annotations

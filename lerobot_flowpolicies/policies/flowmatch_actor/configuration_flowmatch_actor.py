@@ -57,8 +57,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
       end-effector position instead of as world points, so the target only moves with the scene relative to
       the gripper, which is what the 3D relative attention sees. ``relative_position_mode`` says how:
         - "offsets" (ours): each step's offset p_t - p_now from the current position, normalised by
-          ``relative_position_range`` metres. Measured on ALOHA TransferCube (docs/notes.md): much worse than
-          world positions, the arms drift off chunk after chunk.
+          ``relative_position_range`` metres (its ALOHA TransferCube run against world positions:
+          docs/notes.md).
         - "deltas" (the authors' relative trajectories): per-step deltas p_t - p_{t-1} with p_{-1} =
           p_now, normalised by ``relative_delta_range`` metres per step; the chunk is their cumulative sum
           from the current position. The authors also make rotations relative (q_t q_{t-1}^-1); here
@@ -169,8 +169,8 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     relative_delta_range: float = 0.03
     # Low-pass on the executed end-effector positions (ee_* modes; not in the paper, None = off): each step
     # moves this fraction of the way from the last executed target to the predicted one, across chunk
-    # boundaries. On ALOHA TransferCube the predicted targets scatter ~1 cm a step and shake the cube loose
-    # (docs/notes.md).
+    # boundaries. Why: on ALOHA TransferCube the predicted targets scatter from step to step and shake the
+    # cube loose (docs/notes.md).
     action_smoothing: float | None = None
     # ACT's temporal ensembling (ee_* modes; not in the paper, None = off), re-planning every n_action_steps:
     # each executed step averages every chunk that predicted it, weights exp(-coeff * i), i = 0 the oldest.
@@ -201,8 +201,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     num_proprio_attn_layers: int = 3
     dropout: float = 0.1
     # dropout of the attention weights; None = ``dropout`` (the authors'). On CPU any value > 0 forces
-    # PyTorch's unfused attention: a 3dfa_cpu training step (batch 16, one 120x160 camera, 2-core box)
-    # took 1.57 s with 0.1 and 1.28 s with 0.
+    # PyTorch's unfused attention, so a training step costs more (docs/notes.md).
     attention_dropout: float | None = None
     rotary_base: float = 10000.0
     # Highest rotary frequency, radians per metre (1.0 = the authors'). The frequencies per axis run

@@ -68,7 +68,8 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
             (per layer, and the batch's fraction of used codes). restart_dead_codes (not in the paper;
             standard VQ practice): a code whose moving average of uses per batch (decay
             dead_code_decay) falls below dead_code_threshold is moved onto a random current residual;
-            without it the batch perplexity on Meta-World fell from ~90 to ~19 in 30 steps.
+            without it the codes on Meta-World fell out of use within the first training steps
+            (docs/notes.md).
         upsample_mode: how scale-k codes are brought to the finest grid (VAR: bicubic).
         Quantization is VAR's multi-scale residual VQ, the reading of the paper's "upsample + conv for
             cross-scale consistency" that its consistency loss matches exactly (multiscale_quantizer.py):
@@ -108,10 +109,10 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
             (min(SNR_t, min_snr_gamma) / SNR_t, Hang et al. 2023) is the common practical choice. The
             default "none" (gamma_t = 1, DDPM's L_simple, as in DP3's code) is what every h3dp row so far
             trained with: it stays the default until the running breadth rows are done, then flips to
-            "elbo", with the frozen presets pinning "none". Measured on the cosine schedule (T=100):
-            beta_99 is clipped to 0.999, so the eps-space "elbo" weight of t=99 is ~98x the mean and every
-            other t gets 0.1 or less; in x0 space (prediction_type "sample") the weight piles up at the
-            cleanest steps instead (~69x the mean at t=0, 0.2 or less from t=10 on).
+            "elbo", with the frozen presets pinning "none". On the cosine schedule (T=100), from the
+            formula: beta_99 is clipped to 0.999, so the eps-space "elbo" weight of t=99 is ~98x the mean
+            and every other t gets 0.3 or less; in x0 space (prediction_type "sample") the weight piles up
+            at the cleanest steps instead (~69x the mean at t=0, ~0.2 or less from t=10 on).
         use_hierarchical_conditioning=False (ablation "w/o hierarchical action"): every timestep, in
             training and inference, conditions on the finest scale f_hat_K (which already sums all
             scales); multi-scale quantization and its loss stay.
@@ -122,8 +123,8 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
     Training: AdamW lr 1e-4, weight decay 1e-6 (paper), betas (0.95, 0.999) and 500 warm-up steps
         (Diffusion Policy / DP3, not in the paper), cosine LR schedule, grad clip 10. use_ema: an EMA of
         all weights (power 0.75, max decay 0.9999, Diffusion Policy's schedule, updated in
-        policy.update()) is used for inference; diffusion policies are markedly better with it and the
-        paper builds on DP3, which uses it. Set use_ema=False to infer with the online weights.
+        policy.update()) is used for inference, as in Diffusion Policy and DP3, which the paper builds on
+        (not stated in the paper). Set use_ema=False to infer with the online weights.
         ema_copy_restarted_codes: a dead-code restart moves a code of the online codebook onto a current
         residual in one step, while the EMA's copy of that row only drifts towards it (for ~1 / (1 - decay)
         updates it mixes the old and the new code, a code the online model never used). With this option

@@ -6,8 +6,8 @@ downsampling conv, a middle ResNet block, GroupNorm, SiLU, a 1x1 conv_out to the
 The output grid is adaptive-average-pooled to the finest quantization scale, so the finest scale
 quantizes the feature map itself (as in VAR's multi-scale VQ) whatever the input resolution.
 
-Layers have separate weights and run in a Python loop: on CPU that is ~2x faster than one grouped
-convolution (measured with torch 2.11, 1 thread), and it costs little on a GPU at L = 4.
+Layers have separate weights and run in a Python loop: on CPU that is faster than one grouped
+convolution (docs/notes.md), and it costs little on a GPU at L = 4.
 """
 
 from __future__ import annotations

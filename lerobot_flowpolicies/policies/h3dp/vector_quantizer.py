@@ -41,8 +41,8 @@ class LayeredCodebook(nn.Module):
     VQ implementations do: with random initial codes most of 512 codes are never nearest to anything
     and stay dead. ``initialized`` is a buffer, so a loaded checkpoint is never re-initialized.
     `restart_dead` keeps an exponential moving average of each code's use and moves codes that fell
-    out of use onto random current inputs (the usual dead-code restart of VQ training): on Meta-World
-    frames the batch perplexity fell from ~90 to ~19 of 512 codes in 30 steps without it.
+    out of use onto random current inputs (the usual dead-code restart of VQ training): without it the
+    codes fell out of use within the first training steps on Meta-World frames (docs/notes.md).
     Under DDP both stay identical on all ranks: use counts are summed over ranks (the EMA counts
     uses per global batch) and the codes filled from data are rank 0's, broadcast.
     """
