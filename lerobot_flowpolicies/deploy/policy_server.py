@@ -1,10 +1,10 @@
 """`flowpolicies-policy-server`: LeRobot's async-inference policy server, serving 3dfdp, 3dfa and h3dp too.
 
 It runs LeRobot's own `serve` and `PolicyServer` (same flags: --host, --port, --fps,
---inference_latency, --obs_queue_timeout) after the plugin's patch (`install_policy_server_patch` in
-integration/lerobot_patches.py; FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 runs the stock server) has added
-our types to the server's list and made `serve` build `FlowPolicyServer`. Its overrides call
-LeRobot's methods and act only for our types (nothing changes for act, diffusion, ...), where:
+--inference_latency, --obs_queue_timeout) after its patch (`install_policy_server_patch` below;
+FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 runs the stock server) has added our types to the server's
+list and made `serve` build `FlowPolicyServer`. Its overrides call LeRobot's methods and act only
+for our types (nothing changes for act, diffusion, ...), where:
 
 - policy instructions: the checkpoint and the robot's features are checked before loading, and a
   misfit is answered with a gRPC error naming the key, what is expected and what was found;
@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import pickle  # nosec: LeRobot's wire format
 import threading
 from dataclasses import dataclass, field
@@ -300,13 +301,35 @@ def _checkpoint_config(policy_type: str, path: str):
     return cfg
 
 
+# --- the patch: LeRobot's policy server, serving our types too ------------------------------------
+# LeRobot 0.6.1's policy server refuses every policy type outside `async_inference.constants.
+# SUPPORTED_POLICIES`, and, unlike its robot_client, never loads plugins. The patch adds our types to
+# that list (the server reads it on every SendPolicyInstructions) and has `policy_server.serve` build
+# `FlowPolicyServer`, whose overrides call LeRobot's methods and act for our types only (robot inputs
+# checked, observation history, errors sent back to the client). Installed by `main` (the
+# `flowpolicies-policy-server` console script), not on plugin import: it needs gRPC.
+def install_policy_server_patch() -> bool:
+    """Idempotent; returns whether the patch is active.
+
+    FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 keeps LeRobot's server as it is (it refuses our types).
+    """
+    if os.environ.get("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH") == "1":
+        return False
+    from lerobot.async_inference import constants
+
+    for policy_type in FLOW_POLICY_TYPES:
+        if policy_type not in constants.SUPPORTED_POLICIES:  # the very list policy_server imported
+            constants.SUPPORTED_POLICIES.append(policy_type)
+    lerobot_server.PolicyServer = FlowPolicyServer
+    return True
+
+
 def main() -> None:
     import draccus
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    import lerobot_flowpolicies  # noqa: F401  (registers our policy types and processor steps)
-    from lerobot_flowpolicies.integration.lerobot_patches import install_policy_server_patch
-
+    # Our policy types and processor steps are registered: importing this module ran the package's
+    # registration (lerobot_flowpolicies/__init__.py).
     register_third_party_plugins()  # as LeRobot's robot_client does: other plugins' policies too
     if not install_policy_server_patch():
         log.warning("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1: running LeRobot's stock policy server, "

@@ -1,5 +1,4 @@
-"""Four fixes for LeRobot 0.6.1 and `datasets` installed when the plugin is imported, and a fifth installed by
-``flowpolicies-policy-server`` only (each can be switched off).
+"""Four fixes for LeRobot 0.6.1 and `datasets`, installed on plugin import (each can be switched off).
 
 Dataset reader speed: LeRobot formats every parquet row through `hf_transform_to_torch`, which
 turns Arrow data into Python lists and then into tensors, and with delta timestamps
@@ -15,8 +14,8 @@ pandas with our multi-dimensional columns (three upstream `datasets` bugs, one f
 `install_pandas_array_patch`.
 
 Exact resume: see `install_resume_rng_patch`. Per-key observation history: see
-`install_history_keys_patch`. Serving our policies with LeRobot's async inference: see
-`install_policy_server_patch` (installed by `flowpolicies-policy-server` only).
+`install_history_keys_patch`. The patch that lets LeRobot's async-inference server serve our types is the
+deploy layer's own (`deploy/policy_server.py`, installed by `flowpolicies-policy-server`).
 """
 
 from __future__ import annotations
@@ -221,29 +220,3 @@ def install_pandas_array_patch() -> bool:
     array_cls = features.PandasArrayExtensionArray
     return (not isinstance(features.PandasArrayExtensionDtype._metadata, str) and hasattr(array_cls, "__arrow_array__")
             and _flowpolicies_startup.concat_keeps_rows(array_cls))
-
-
-# --- async inference: LeRobot's policy server, serving our types too ------------------------------
-# LeRobot 0.6.1's policy server refuses every policy type outside `async_inference.constants.
-# SUPPORTED_POLICIES`, and, unlike its robot_client, never loads plugins. The patch adds our types to
-# that list (the server reads it on every SendPolicyInstructions) and has `policy_server.serve` build
-# `deploy.policy_server.FlowPolicyServer`, whose overrides call LeRobot's methods and act for our types
-# only (robot inputs checked, observation history, errors sent back to the client). Installed by the
-# `flowpolicies-policy-server` console script, not on plugin import: it needs gRPC.
-def install_policy_server_patch() -> bool:
-    """Idempotent; returns whether the patch is active.
-
-    FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1 keeps LeRobot's server as it is (it refuses our types).
-    """
-    if os.environ.get("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH") == "1":
-        return False
-    from lerobot.async_inference import constants, policy_server
-
-    from lerobot_flowpolicies.deploy.policy_server import FlowPolicyServer
-    from lerobot_flowpolicies.deploy.robot_io import FLOW_POLICY_TYPES
-
-    for policy_type in FLOW_POLICY_TYPES:
-        if policy_type not in constants.SUPPORTED_POLICIES:  # the very list policy_server imported
-            constants.SUPPORTED_POLICIES.append(policy_type)
-    policy_server.PolicyServer = FlowPolicyServer
-    return True

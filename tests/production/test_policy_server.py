@@ -37,7 +37,7 @@ from lerobot_flowpolicies.deploy.chunks import ObservationHistory, TimestepEnsem
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import FlowMatchActor3DPolicy
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
-from tests.conftest import BIN
+from tests.conftest import BIN, REPO
 from tests.policies import test_flow_diffusion as fdp_t
 from tests.policies import test_flowmatch_actor as fa_t
 from tests.policies import test_h3dp as h3_t
@@ -192,6 +192,15 @@ class LocalRollout:
 # ---------------------------------------------------------------------------------------------
 # fixtures: an env, tiny real-robot-like checkpoints, a server
 # ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module", autouse=True)
+def checkout_stays_clean():
+    """LeRobot's server logs to logs/ in its working directory: every server and import here uses a tmp dir."""
+    before = set((REPO / "logs").glob("*"))
+    yield
+    left = sorted(str(p.relative_to(REPO)) for p in set((REPO / "logs").glob("*")) - before)
+    assert not left, f"the policy-server tests left {left} in the checkout; expected their logs under tmp dirs"
+
+
 @pytest.fixture(scope="module")
 def env():
     from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
@@ -319,10 +328,13 @@ def test_served_chunks_equal_local_inference_over_an_episode(policy_type, server
           f"ratio {trip / chunk:.2f}")
 
 
-def test_patch_off_switch_leaves_lerobots_server_alone(monkeypatch):
+def test_patch_off_switch_leaves_lerobots_server_alone(monkeypatch, tmp_path):
     from lerobot.async_inference import constants
 
-    from lerobot_flowpolicies.integration.lerobot_patches import install_policy_server_patch
+    # importing LeRobot's policy_server opens logs/policy_server_<time>.log in the working directory (a class
+    # attribute of its PolicyServer): import it from tmp_path, not from the checkout
+    monkeypatch.chdir(tmp_path)
+    from lerobot_flowpolicies.deploy.policy_server import install_policy_server_patch
 
     monkeypatch.setenv("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH", "1")
     before = list(constants.SUPPORTED_POLICIES)
