@@ -48,17 +48,6 @@ def repo_relative(path) -> str:
         return str(path)
 
 
-def print_report(report: dict, out: str | Path | None = None) -> None:
-    """Print a one-off study's JSON report and, when ``out`` is given, also save it there."""
-    import json
-
-    text = json.dumps(report, indent=1, default=str)
-    if out:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(text)
-    print(text)
-
-
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

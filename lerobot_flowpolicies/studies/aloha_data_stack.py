@@ -1,5 +1,5 @@
-"""Measures the ALOHA data stack (docs/data-stack.md): ``aloha_3d`` step time vs LeRobot's stock ``aloha`` env,
-scripted-expert acceptance over 100 seeds, and the 50-episode datasets of both tasks in both control
+"""Measures the ALOHA data stack (docs/data-stack.md): ``aloha_3d`` step time vs LeRobot's stock ``aloha``
+env, scripted-expert acceptance over 100 seeds, and the 50-episode datasets of both tasks in both control
 modes (recording throughput, a load through LeRobot's own ``LeRobotDataset``, scene-flow label
 accuracy). Writes ``docs/results/aloha_data_stack.json`` and the section of docs/data-stack.md between
 ``<!-- aloha-data:start -->`` and ``<!-- aloha-data:end -->``.
@@ -18,8 +18,6 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
 from lerobot_flowpolicies.bench.machine import REPO_ROOT, machine_label
 from lerobot_flowpolicies.bench.shipped import configs_root
 
@@ -35,7 +33,8 @@ def step_time(task: str, steps: int) -> dict:
     ours = aloha_3d_step_ms(task, steps, warmup=5, height=240, width=320, num_points=1024, camera="top")
     stock = stock_aloha_step_ms(task, steps, warmup=5)
     return {"task": task, "steps": steps, "stock_aloha_step_ms": stock, "aloha_3d": ours,
-            "speedup": stock / ours["step_ms"], "ours_emits": "240x320 top RGB + depth + calibration + 1024-point cloud"}
+            "speedup": stock / ours["step_ms"],
+            "ours_emits": "240x320 top RGB + depth + calibration + 1024-point cloud"}
 
 
 def protocol_config(control: str, workers: int):
@@ -55,8 +54,8 @@ def record_dataset(task: str, control: str, workers: int, flow_episodes: int) ->
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_flowpolicies.bench.runner import Bench
-    from lerobot_flowpolicies.data.flow_check import scene_flow_label_errors
     from lerobot_flowpolicies.data.record import load_recording_meta
+    from lerobot_flowpolicies.studies.data_stack import flow_label_accuracy
 
     cfg = protocol_config(control, workers)
     load_before = os.getloadavg()[0]
@@ -64,21 +63,20 @@ def record_dataset(task: str, control: str, workers: int, flow_episodes: int) ->
     meta = load_recording_meta(ds.root)
     loaded = LeRobotDataset(ds.repo_id, root=ds.root)
     sample = loaded[len(loaded) // 2]
-    errors = np.concatenate([scene_flow_label_errors(ds.root, ds.repo_id, episode=e) for e in range(flow_episodes)])
     return {
         "task": task, "control": control, "repo_id": ds.repo_id, "root": str(ds.root),
-        "command": ds.record_command, "record_wall_s": ds.record_wall_s, "episodes": loaded.num_episodes, "frames": loaded.num_frames,
+        "command": ds.record_command, "record_wall_s": ds.record_wall_s, "episodes": loaded.num_episodes,
+        "frames": loaded.num_frames,
         "frames_per_s": meta["frames_per_s"], "num_workers": meta.get("num_workers", workers),
         "recorder_acceptance": meta["acceptance_rate"], "load_average_at_start": load_before,
         "action_dim": int(sample["action"].shape[-1]), "features": sorted(loaded.meta.features),
-        "flow_points_checked": int(len(errors)),
-        "flow_within_2mm": float((errors < 0.002).mean()) if len(errors) else None,
-        "flow_error_median_mm": float(np.median(errors) * 1000) if len(errors) else None,
+        **flow_label_accuracy(ds.root, ds.repo_id, flow_episodes),
     }
 
 
 def lerobot_check(recording: dict, out_dir: Path) -> dict:
-    """LeRobot's built-in ACT trains 2 steps on a recorded joint-mode dataset; lerobot-eval runs one episode."""
+    """LeRobot's built-in ACT trains 2 steps on a recorded joint-mode dataset; lerobot-eval runs one
+    episode."""
     import shlex
     import subprocess
     import time
@@ -98,8 +96,8 @@ def lerobot_check(recording: dict, out_dir: Path) -> dict:
              f"--output_dir={train_dir}"]
     evaluate = [executable("lerobot-eval"), f"--policy.path={train_dir}/checkpoints/last/pretrained_model",
                 "--env.type=aloha_3d", f"--env.task={recording['task']}", "--env.control=joint",
-                f"--env.image_height={h}", f"--env.image_width={w}", "--eval.n_episodes=1", "--eval.batch_size=1",
-                "--policy.device=cpu", f"--output_dir={eval_dir}"]
+                f"--env.image_height={h}", f"--env.image_width={w}", "--eval.n_episodes=1",
+                "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}"]
     out = {"task": recording["task"], "repo_id": recording["repo_id"], "commands": []}
     for name, cmd, folder in (("train", train, train_dir), ("eval", evaluate, eval_dir)):
         if folder.exists():
@@ -123,30 +121,33 @@ def readme_section(result: dict) -> str:
         f"Measured {result['date']} on {machine_label(result['machine'])}, commit `{result['commit'][:10]}`, "
         f"with `{result['command']}` (JSON: `docs/results/aloha_data_stack.json`).",
         "",
-        "| task | aloha_3d step (ms) | stock `aloha` step (ms) | speedup | expert acceptance ee | expert acceptance joint |",
+        "| task | aloha_3d step (ms) | stock `aloha` step (ms) | speedup | expert acceptance ee "
+        "| expert acceptance joint |",
         "|---|---|---|---|---|---|",
     ]
     acc = {(a["task"], a["control"]): a for a in result.get("expert_acceptance", [])}
     for s in result.get("step_time", []):
-        cells = [f"{acc[(s['task'], c)]['accepted']}/{acc[(s['task'], c)]['num_seeds']}" if (s["task"], c) in acc else "-"
-                 for c in CONTROLS]
+        cells = [f"{acc[(s['task'], c)]['accepted']}/{acc[(s['task'], c)]['num_seeds']}"
+                 if (s["task"], c) in acc else "-" for c in CONTROLS]
         lines.append(f"| {s['task']} | {s['aloha_3d']['step_ms']:.1f} | {s['stock_aloha_step_ms']:.1f} | "
                      f"{s['speedup']:.1f}x | {cells[0]} | {cells[1]} |")
     lines += [
         "",
         "Step time: one `aloha_3d` step with one 240x320 top camera (RGB + depth rendered at that size, no "
         "shadows or reflections, plus the 1024-point cloud) against one step of LeRobot's stock `aloha` env "
-        "(its default 480x640 top RGB), same process, same task and seed, holding the start pose. The experts "
-        "replay in `joint` the joint targets of their `ee` rollout from the same seed.",
+        "(its default 480x640 top RGB), same process, same task and seed, holding the start pose. The "
+        "experts replay in `joint` the joint targets of their `ee` rollout from the same seed.",
         "",
-        "| dataset | control | episodes | frames | recording (frames/s) | flow labels within 2 mm | `LeRobotDataset` load |",
+        "| dataset | control | episodes | frames | recording (frames/s) | flow labels within 2 mm "
+        "| `LeRobotDataset` load |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in result.get("recording", []):
         flow = (f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']}"
                 if r["flow_within_2mm"] is not None else "-")
         lines.append(f"| `{r['repo_id']}` | {r['control']} | {r['episodes']} | {r['frames']} | "
-                     f"{r['frames_per_s']:.1f} ({r['num_workers']} workers, load {r['load_average_at_start']:.1f}) | "
+                     f"{r['frames_per_s']:.1f} ({r['num_workers']} workers, "
+                     f"load {r['load_average_at_start']:.1f}) | "
                      f"{flow} | ok, action dim {r['action_dim']} |")
     lines += [
         "",
@@ -157,10 +158,11 @@ def readme_section(result: dict) -> str:
     ]
     for c in result.get("lerobot_check", []):
         ok = c.get("train_returncode") == 0 and c.get("eval_returncode") == 0
-        lines += ["", f"LeRobot's own tools on `{c['repo_id']}` ({'passed' if ok else 'FAILED'}): built-in ACT "
-                  f"trained 2 steps ({c.get('train_wall_s', 0):.0f} s), then `lerobot-eval --env.type=aloha_3d` ran "
-                  f"{c.get('eval_episodes', 0)} full episode from that checkpoint ({c.get('eval_wall_s', 0):.0f} s; "
-                  "success is not the point of 2 steps):", "", "```bash",
+        lines += ["", f"LeRobot's own tools on `{c['repo_id']}` ({'passed' if ok else 'FAILED'}): "
+                  f"built-in ACT trained 2 steps ({c.get('train_wall_s', 0):.0f} s), then "
+                  f"`lerobot-eval --env.type=aloha_3d` ran {c.get('eval_episodes', 0)} full episode from "
+                  f"that checkpoint ({c.get('eval_wall_s', 0):.0f} s; success is not the point of 2 steps):",
+                  "", "```bash",
                   *[cmd.replace(str(REPO_ROOT) + "/", "") for cmd in c["commands"]], "```"]
     return "\n".join(lines)
 

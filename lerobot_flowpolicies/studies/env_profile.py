@@ -1,6 +1,7 @@
 """Where a 3D env step's time goes, and the step before vs after the speed work (docs/speed.md).
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.env_profile --task=button-press-v3 --steps=40
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.env_profile \\
+        --task=button-press-v3 --steps=40
 
 "before" is the same env with the pre-speed-work code paths switched back on: depth and segmentation
 rendered in the multisampled RGB context (``CameraRig.plain_depth_context=False``) and farthest point
@@ -20,6 +21,10 @@ import statistics
 import time
 
 import numpy as np
+
+from lerobot_flowpolicies.bench.machine import machine_info
+from lerobot_flowpolicies.studies.entry import prepare_process, print_report, study_command
+from lerobot_flowpolicies.studies.env_step_time import start_pose, stock_env
 
 
 def make_env(env_type: str, task: str, reference: bool, segmentation: bool = False):
@@ -45,7 +50,7 @@ def _actions(env, steps: int, seed: int) -> np.ndarray:
     low, high = env.action_space.low, env.action_space.high
     if env.action_space.shape[0] == 4:  # Meta-World deltas
         return rng.uniform(-1, 1, size=(steps, 4)).astype(np.float32)
-    hold = env.reset(seed=0)[0]["agent_pos"].astype(np.float32)  # ALOHA: hold the start pose
+    hold = start_pose(env)  # ALOHA: hold the start pose
     return np.repeat(np.clip(hold, low, high)[None], steps, axis=0)
 
 
@@ -57,38 +62,42 @@ def breakdown(env, actions: np.ndarray, reference: bool) -> dict:
 
     parts: dict[str, list[float]] = {}
 
-    def timed(name, fn):
+    def timed(name, fn, *args):
         t0 = time.perf_counter()
-        out = fn()
+        out = fn(*args)
         parts.setdefault(name, []).append(1e3 * (time.perf_counter() - t0))
         return out
+
+    def to_t(arrays):
+        return [torch.as_tensor(np.asarray(x, dtype=np.float32))[None] for x in arrays]
+
+    def unproject(frames, rgb):
+        pts, valid = [], []
+        for fr, col in zip(frames, rgb, strict=True):
+            p, v = g.depth_to_world_points(*to_t([fr.depth, fr.intrinsics, fr.extrinsics]), zfar=env.rig.zfar)
+            pts.append(torch.cat([p, to_t([col.astype(np.float32) / 255.0])[0].flatten(-3, -2)], -1))
+            valid.append(v)
+        return torch.cat(pts, -2), torch.cat(valid, -1)
+
+    def crop(pts, valid):
+        return valid & g.crop_mask(pts[..., :3], env.bounds[0], env.bounds[1])
+
+    def observe():
+        return env._observe(*([env.last_raw_obs] if hasattr(env, "last_raw_obs") else []))
 
     cams = env.cameras
     with _fps_mode(reference):
         for a in actions:
-            timed("physics", lambda a=a: env.step_physics(a))
+            timed("physics", env.step_physics, a)
             color = timed("render_rgb", lambda: env.rig.render(env.data, rgb=True, depth=False))
             frames = timed("render_depth", lambda: env.rig.render(env.data, rgb=False, depth=True))
-            f = [frames[c] for c in cams]
             rgb = [color[c].rgb for c in cams]
-
-            def to_t(arrays):
-                return [torch.as_tensor(np.asarray(x, dtype=np.float32))[None] for x in arrays]
-
-            def unproject():
-                pts, valid = [], []
-                for fr, col in zip(f, rgb, strict=True):
-                    p, v = g.depth_to_world_points(*to_t([fr.depth, fr.intrinsics, fr.extrinsics]), zfar=env.rig.zfar)
-                    pts.append(torch.cat([p, to_t([col.astype(np.float32) / 255.0])[0].flatten(-3, -2)], -1))
-                    valid.append(v)
-                return torch.cat(pts, -2), torch.cat(valid, -1)
-
-            pts, valid = timed("unproject", unproject)
-            valid = timed("crop", lambda: valid & g.crop_mask(pts[..., :3], env.bounds[0], env.bounds[1]))
+            pts, valid = timed("unproject", unproject, [frames[c] for c in cams], rgb)
+            valid = timed("crop", crop, pts, valid)
             parts.setdefault("points_after_crop", []).append(float(valid.sum()))
-            idx, _ = timed("fps", lambda: g.farthest_point_sampling(pts, env.num_points, valid))
-            timed("gather", lambda: g.gather_points(pts, idx))
-            timed("observe_total", lambda: env._observe(*([env.last_raw_obs] if hasattr(env, "last_raw_obs") else [])))
+            idx, _ = timed("fps", g.farthest_point_sampling, pts, env.num_points, valid)
+            timed("gather", g.gather_points, pts, idx)
+            timed("observe_total", observe)
     return {k: round(statistics.median(v), 3) for k, v in parts.items()}
 
 
@@ -107,37 +116,17 @@ def interleaved_steps(envs: dict, actions: np.ndarray, reference: dict) -> dict:
             for k, v in times.items()}
 
 
-def stock_env(env_type: str, task: str):
-    if env_type == "metaworld_3d":
-        from lerobot.envs.metaworld import MetaworldEnv
-
-        env = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
-    else:
-        import gymnasium as gym
-        from lerobot.envs.configs import AlohaEnv
-
-        import gym_aloha  # noqa: F401  (registers gym_aloha/*)
-
-        env = gym.make(f"gym_aloha/{task}", disable_env_checker=True, **AlohaEnv(task=task).gym_kwargs)
-    env.reset(seed=0)
-    return env
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="metaworld_3d", choices=["metaworld_3d", "aloha_3d"])
     p.add_argument("--task", default="button-press-v3")
     p.add_argument("--steps", type=int, default=40)
-    p.add_argument("--stock", action="store_true", help="also step LeRobot's stock env (the data-stack ratio)")
+    p.add_argument("--stock", action="store_true",
+                   help="also step LeRobot's stock env (the data-stack ratio)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
-
-    torch.set_num_threads(1)
-    from lerobot_flowpolicies.bench.machine import machine_info, print_report
-
+    prepare_process(1)
     envs = {"after": make_env(args.env, args.task, reference=False),
             "before": make_env(args.env, args.task, reference=True)}
     if args.stock:
@@ -151,11 +140,11 @@ def main(argv=None):
         "env": args.env, "task": args.task, "steps": args.steps,
         "step": steps,
         "speedup_after_over_before": round(steps["before"]["mean_ms"] / steps["after"]["mean_ms"], 3),
-        "breakdown_after": breakdown(make_env(args.env, args.task, reference=False), actions, reference=False),
-        "breakdown_before": breakdown(make_env(args.env, args.task, reference=True), actions, reference=True),
+        "breakdown_after": breakdown(make_env(args.env, args.task, False), actions, reference=False),
+        "breakdown_before": breakdown(make_env(args.env, args.task, True), actions, reference=True),
         "machine": machine_info(),
         "load_average": os.getloadavg(),
-        "command": "python -m lerobot_flowpolicies.studies.env_profile " + " ".join(argv or []),
+        "command": study_command("lerobot_flowpolicies.studies.env_profile", argv),
     }
     if args.stock:
         out["stock_over_after"] = round(steps["stock"]["mean_ms"] / steps["after"]["mean_ms"], 3)

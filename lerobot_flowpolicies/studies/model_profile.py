@@ -1,4 +1,4 @@
-"""Where a policy's chunk and training step spend their time (docs/speed.md), ours against LeRobot's diffusion.
+"""Where a policy's chunk and training step spend their time (docs/speed.md), ours against diffusion.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python -m lerobot_flowpolicies.studies.model_profile \\
         --policies=diffusion_cpu,3dfa_cpu,3dfdp_cpu,h3dp_cpu_sample --work_dir=outputs/speed
@@ -22,6 +22,8 @@ import statistics
 import time
 from collections import defaultdict
 from pathlib import Path
+
+from lerobot_flowpolicies.studies.entry import prepare_process, print_report, study_command
 
 
 def module_times(policy, fn, max_depth: int = 3, repeats: int = 2) -> dict[str, dict]:
@@ -70,7 +72,8 @@ def op_profile(fn, top: int = 8) -> dict:
         "wall_ms_profiled": round(1e3 * wall, 2),
         "aten_self_ms": round(1e3 * inside, 2),
         "outside_aten_fraction": round(max(0.0, 1 - inside / wall), 3),
-        "top_ops": [{"op": e.key, "self_ms": round(e.self_cpu_time_total / 1e3, 2), "calls": e.count} for e in heaviest],
+        "top_ops": [{"op": e.key, "self_ms": round(e.self_cpu_time_total / 1e3, 2), "calls": e.count}
+                    for e in heaviest],
     }
 
 
@@ -79,8 +82,10 @@ def train_step_parts(p, cfg, steps: int) -> dict:
     import torch
     from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
 
-    ds = LeRobotDataset(p.meta.repo_id, root=p.meta.root, delta_timestamps=resolve_delta_timestamps(p.pcfg, p.meta))
-    loader = iter(torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0))
+    ds = LeRobotDataset(p.meta.repo_id, root=p.meta.root,
+                        delta_timestamps=resolve_delta_timestamps(p.pcfg, p.meta))
+    loader = iter(torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True,
+                                              num_workers=0))
     optimizer = p.pcfg.get_optimizer_preset().build(p.policy.get_optim_params())
     p.policy.train()
     parts: dict[str, list[float]] = defaultdict(list)
@@ -126,26 +131,26 @@ def main(argv=None):
     p.add_argument("--num_threads", type=int, default=1)
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    prepare_process(args.num_threads)
     import torch
     from lerobot.datasets import LeRobotDatasetMetadata
 
     from lerobot_flowpolicies.bench import latency as lat
     from lerobot_flowpolicies.bench.configs import LatencyConfig
-    from lerobot_flowpolicies.bench.machine import machine_info, print_report
+    from lerobot_flowpolicies.bench.machine import machine_info
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
-    torch.set_num_threads(args.num_threads)
     specs = [s for s in args.policies.split(",") if s]
     cfg = LatencyConfig(policies=specs, task=args.task, n_demos=args.n_demos, work_dir=Path(args.work_dir),
                         train_batch_size=args.train_batch_size, num_threads=args.num_threads)
     bench, ds = lat.ensure_latency_dataset(cfg)
-    frames = lat.collect_observations(lat.make_env_config(cfg.env, cfg.task, cfg.env_args), 1, n_frames=4, seed=0)
+    env_cfg = lat.make_env_config(cfg.env, cfg.task, cfg.env_args)
+    frames = lat.collect_observations(env_cfg, 1, n_frames=4, seed=0)
     peak = lat.matmul_peak_gflops()
-    result = {"task": args.task, "num_threads": torch.get_num_threads(), "matmul_peak_gflop_per_s": round(peak, 2),
+    result = {"task": args.task, "num_threads": torch.get_num_threads(),
+              "matmul_peak_gflop_per_s": round(peak, 2),
               "cpu_bf16": lat.cpu_bf16_support(), "machine": machine_info(), "load_average": os.getloadavg(),
-              "command": "python -m lerobot_flowpolicies.studies.model_profile " + " ".join(argv or []), "policies": {}}
+              "command": study_command("lerobot_flowpolicies.studies.model_profile", argv), "policies": {}}
     for spec in specs:
         preset = resolve_preset(spec)
         view, _ = bench.training_view(ds, preset)
@@ -167,17 +172,20 @@ def main(argv=None):
         chunk_ms = statistics.median(walls)
         flops = lat.chunk_flops(prep, 1, "cpu")
         mods = module_times(prep.policy, chunk)
-        heavy = {k: v for k, v in sorted(mods.items(), key=lambda kv: -kv[1]["ms"]) if v["ms"] >= 0.02 * chunk_ms}
+        heavy = {k: v for k, v in sorted(mods.items(), key=lambda kv: -kv[1]["ms"])
+                 if v["ms"] >= 0.02 * chunk_ms}
         entry = {
             "chunk_ms": round(chunk_ms, 2), "chunk_ms_all": [round(w, 2) for w in walls],
-            "flops_per_chunk": flops, "chunk_fraction_of_peak": lat.fraction_of_peak(flops, chunk_ms / 1e3, peak),
+            "flops_per_chunk": flops,
+            "chunk_fraction_of_peak": lat.fraction_of_peak(flops, chunk_ms / 1e3, peak),
             "chunk_modules": heavy, "chunk_ops": op_profile(chunk),
             "params": prep.params,
         }
         if args.train_steps > 0:
             entry["train_step"] = train_step_parts(prep, cfg, args.train_steps)
+            flops_cfg = LatencyConfig(train_batch_size=args.train_batch_size, train_iters=0)
             _, flops_sample = lat.train_throughput(prep.policy, prep.pcfg, prep.pre, prep.meta, "cpu",
-                                                   LatencyConfig(train_batch_size=args.train_batch_size, train_iters=0))
+                                                   flops_cfg)
             entry["train_flops_per_sample"] = round(flops_sample)
             entry["train_fraction_of_peak"] = lat.fraction_of_peak(
                 flops_sample, 1 / entry["train_step"]["samples_per_s"], peak)

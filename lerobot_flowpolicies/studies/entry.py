@@ -1,0 +1,32 @@
+"""What every study script does around its measurement: the same process set-up, the command line it
+records, the JSON report it prints. (The harness, ``bench/``, has its own result files and schema.)"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def prepare_process(num_threads: int = 1) -> None:
+    """Offscreen rendering, no Hub access, and pinned torch threads, so timings are per core and comparable
+    across runs (a variable already set by the caller wins)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    torch.set_num_threads(num_threads)
+
+
+def study_command(module: str, argv: list[str] | None) -> str:
+    """The command a report says it came from: ``python -m <module> <args>``."""
+    return " ".join([f"python -m {module}", *(argv or [])])
+
+
+def print_report(report: dict, out: str | Path | None = None) -> None:
+    """Print a study's JSON report and, when ``out`` is given, also save it there."""
+    text = json.dumps(report, indent=1, default=str)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+    print(text)
