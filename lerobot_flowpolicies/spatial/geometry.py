@@ -209,7 +209,7 @@ def _fps_loop_torch(coords: Tensor, valid: Tensor, num_samples: int) -> Tensor:
 
 def _fps_loop_numpy(coords: np.ndarray, valid: np.ndarray, num_samples: int) -> np.ndarray:
     """Reference loop (and the fallback without numba): ~11 numpy calls per sample, so per-call
-    overhead, not arithmetic, sets its cost (~25 ms for 1024 of ~1,100 points)."""
+    overhead, not arithmetic, sets its cost (docs/speed.md)."""
     batch, _, num_points = coords.shape
     indices = np.zeros((batch, num_samples), dtype=np.int64)
     diff = np.empty(num_points, dtype=np.float32)
@@ -271,8 +271,8 @@ _FPS_KERNEL: list = []  # [compiled _fps_loop_fused, or None without numba], fil
 def _fps_kernel():
     """numba-compiled :func:`_fps_loop_fused`, or None where numba is missing (the numpy loop runs).
 
-    Compiled on first use (importing numba costs ~0.3 s, compiling ~1 s) and cached on disk, so
-    later processes only load it. ~15-20x faster than the numpy loop on the envs' ~1,100-point clouds.
+    Compiled on first use (a one-off cost: importing numba, compiling) and cached on disk, so later
+    processes only load it; much faster than the numpy loop on the envs' clouds (docs/speed.md).
     """
     if not _FPS_KERNEL:
         try:
