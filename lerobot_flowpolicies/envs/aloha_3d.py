@@ -166,8 +166,8 @@ class Aloha3DEnv(gym.Env):
         self._n_substeps = int(round(DT / model.opt.timestep))
         if self.control == "ee":
             model.eq_solimp[:, :3] = STIFF_WELD_SOLIMP
-        # gym-aloha's scene asks for 4x multisampling: 3x slower RGB on a software renderer for
-        # barely visible edge smoothing at 240x320, so it is off unless asked for.
+        # gym-aloha's scene asks for 4x multisampling: much slower RGB on a software renderer
+        # (docs/notes.md) for barely visible edge smoothing at 240x320, so it is off unless asked for.
         model.vis.quality.offsamples = 4 if self.antialias else 0
         if not self.mocap_markers:
             # The ee scenes draw each mocap target as a red cross: a controller marker, not a scene object.
