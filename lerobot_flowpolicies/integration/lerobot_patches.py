@@ -4,10 +4,10 @@ Dataset reader speed: LeRobot formats every parquet row through `hf_transform_to
 turns Arrow data into Python lists and then into tensors, and with delta timestamps
 `DatasetReader._query_hf_dataset` reads `hf_dataset[key][indices]`, which in `datasets` 4.x formats
 whole rows for every key. On our datasets (1024x6 point clouds, 16x100x3 scene flow) that made
-3dfdp training data-bound (~11 ms a sample). The patch reads each queried key from a single-column
+3dfdp training data-bound. The patch reads each queried key from a single-column
 view, and where the parquet holds no images or language rows (the only columns that transform does
 more for than `torch.tensor`) and the dataset has no videos, it formats with `datasets`' own torch formatter (Arrow -> NumPy ->
-tensor, ~4x faster). Either way the samples are the very same tensors, dtypes included
+tensor, faster). Either way the samples are the very same tensors, dtypes included
 (tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
 
 pandas with our multi-dimensional columns (three upstream `datasets` bugs, one fix): see
