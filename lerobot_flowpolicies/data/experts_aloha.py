@@ -161,8 +161,8 @@ class AlohaWaypointExpert(ScriptedExpert):
         coming from inverse dynamics of the recorded motion in the joint scene (gravity, inertia
         and the joints' 30-60 N m dry friction; contacts off). The joint scene's position servos
         are weak (kp 10-20 on the wrist), so replaying the bare joint positions lags the ee rollout
-        by ~1 cm and only ~7% of insertions succeed; with the feed-forward the replay stays within
-        a few mm. Grippers: the commanded normalized opening, as in ACT's recipe.
+        and most insertions fail; with the feed-forward the replay stays close to it (docs/notes.md).
+        Grippers: the commanded normalized opening, as in ACT's recipe.
         """
         import mujoco
 
