@@ -330,7 +330,8 @@ class Bench:
 
         Why: with delta timestamps LeRobot queries every ``observation.*`` key separately and each query
         formats whole rows, so unused heavy columns (1024x6 point clouds, 16x100x3 scene flow) make an
-        RGB policy's data loading ~20x slower. Dropping them changes no value the policy sees.
+        RGB policy's data loading many times slower (docs/benchmark.md). Dropping them changes no
+        value the policy sees.
         Columns kept: the preset's ``dataset_keys`` or, for presets with ``input_keys``, the selected
         inputs + ``action``; presets with neither train on the full dataset.
         """
