@@ -174,7 +174,7 @@ def _frame_dict(obs: dict, action: np.ndarray, cameras, seed: int) -> dict:
     }
     for cam in cameras:
         frame[keys.rgb_key(cam)] = obs["pixels"][cam]
-        frame[keys.depth_key(cam)] = obs[f"depth.{cam}"].astype(np.float32)
+        frame[keys.depth_key(cam)] = obs[keys.env_depth_key(cam)].astype(np.float32)
         frame[keys.intrinsics_key(cam)] = obs[f"intrinsics.{cam}"].astype(np.float32)
         frame[keys.extrinsics_key(cam)] = obs[f"extrinsics.{cam}"].astype(np.float32)
     return frame

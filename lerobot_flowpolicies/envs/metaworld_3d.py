@@ -16,6 +16,7 @@ from lerobot_flowpolicies.envs.cameras import CameraRig
 from lerobot_flowpolicies.envs.configs import check_video_frames
 from lerobot_flowpolicies.envs.observation import camera_observation
 from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
+from lerobot_flowpolicies.integration.keys import env_depth_key
 
 # DP3 / LeRobot move `corner2` to this position so the workspace fills the view.
 DP3_CORNER2_POS = (0.75, 0.075, 0.7)
@@ -80,7 +81,7 @@ class MetaWorld3DEnv(gym.Env):
             "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
         }
         for c in self.cameras:
-            obs[f"depth.{c}"] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
+            obs[env_depth_key(c)] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
             obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
             obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
         self.observation_space = spaces.Dict(obs)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_flowpolicies.spatial.geometry import point_cloud_numpy
 from lerobot_flowpolicies.envs.cameras import CameraFrame
+from lerobot_flowpolicies.integration.keys import env_depth_key
+from lerobot_flowpolicies.spatial.geometry import point_cloud_numpy
 
 
 def camera_observation(
@@ -41,7 +42,7 @@ def camera_observation(
         cloud = cloud[:, :6]
     obs = {"pixels": {c: frames[c].rgb for c in cameras}, "point_cloud": cloud}
     for c in cameras:
-        obs[f"depth.{c}"] = frames[c].depth[..., None]
+        obs[env_depth_key(c)] = frames[c].depth[..., None]
         obs[f"intrinsics.{c}"] = frames[c].intrinsics
         obs[f"extrinsics.{c}"] = frames[c].extrinsics
     return obs, body_ids

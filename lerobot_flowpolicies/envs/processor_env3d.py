@@ -9,7 +9,7 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE, depth_key
+from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE, depth_key, env_observation_depth_key
 
 
 @dataclass
@@ -31,7 +31,7 @@ class Env3DObservationStep(ObservationProcessorStep):
     def observation(self, observation):
         out = dict(observation)
         for cam in self.cameras:
-            raw_key = f"observation.depth.{cam}"
+            raw_key = env_observation_depth_key(cam)
             if raw_key not in out:
                 raise KeyError(f"env observation lacks {raw_key!r} (depth for camera {cam!r}); keys: {sorted(out)}")
             depth = torch.as_tensor(out.pop(raw_key)).float()

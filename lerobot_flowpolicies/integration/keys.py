@@ -21,6 +21,17 @@ def depth_key(camera: str) -> str:
     return f"observation.images.{camera}_depth"
 
 
+def env_depth_key(camera: str) -> str:
+    """The depth entry of our envs' raw observation, (H, W, 1) metres, before any processing."""
+    return f"depth.{camera}"
+
+
+def env_observation_depth_key(camera: str) -> str:
+    """`env_depth_key` once LeRobot's `preprocess_observation` has prefixed it (every extra env key gets
+    ``observation.``); the env processor (`flowpolicies_env_3d`) renames it to `depth_key`."""
+    return f"observation.{env_depth_key(camera)}"
+
+
 def intrinsics_key(camera: str) -> str:
     return f"observation.intrinsics.{camera}"
 
