@@ -106,13 +106,6 @@ def test_voxel_downsample_one_point_per_voxel():
         g.voxel_downsample(pts, 0)
 
 
-def test_rotation_6d_round_trip_and_quaternion():
-    q = torch.tensor([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], dtype=torch.float32)  # 90 deg about z
-    r = g.quaternion_to_matrix(q)
-    np.testing.assert_allclose(r.numpy(), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)
-    torch.testing.assert_close(g.rotation_6d_to_matrix(g.rotation_matrix_to_6d(r)), r)
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     depth = torch.rand(2, 16, 16) + 0.5

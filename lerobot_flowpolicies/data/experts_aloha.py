@@ -11,8 +11,8 @@ slips do not spoil an episode.
 copy of the env with the same seed (no rendering), records the arm joints reached after every
 step and the gripper commands, and ``act`` returns those 14-D joint targets step by step — the
 ACT recipe for joint-space demonstrations, plus an inverse-dynamics feed-forward offset that the
-weak joint servos need to follow the recorded motion (see ``joint_plan``). Episodes whose ee rollout fails still replay; the
-recorder keeps only successful ones.
+weak joint servos need to follow the recorded motion (see ``joint_plan``). Episodes whose ee rollout
+fails still replay; the recorder keeps only successful ones.
 """
 
 from __future__ import annotations
@@ -22,37 +22,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_flowpolicies.data.experts import ScriptedExpert, register_expert
+from lerobot_flowpolicies.spatial.rotations import (
+    parent_pose,
+    pose_in_frame,
+    quaternion_from_axis_angle,
+    quaternion_multiply,
+    quaternion_rotate,
+    quaternion_slerp,
+)
 
 # Resting heights of the objects' centres on the table (z = 0 is the table top).
 CUBE_REST_Z = 0.02
 PEG_REST_Z = 0.01
 SOCKET_REST_Z = 0.022
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vector ``v`` by unit quaternion ``q`` (wxyz)."""
-    return quat_mul(quat_mul(q, np.concatenate([[0.0], v])), quat_conj(q))[1:]
-
-
-def axis_angle_quat(axis, degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    half = np.deg2rad(degrees) / 2.0
-    return np.concatenate([[np.cos(half)], np.sin(half) * axis])
 
 
 # Arm bases (world xy) and the direction their grippers point at zero waist angle.
@@ -69,19 +51,7 @@ def yaw_towards(arm: int, target_xyz: np.ndarray) -> np.ndarray:
     d = target_xyz[:2] - ARM_BASE_XY[arm]
     f = ARM_FORWARD_XY[arm]
     angle = np.arctan2(f[0] * d[1] - f[1] * d[0], f @ d)
-    return axis_angle_quat([0, 0, 1], np.rad2deg(angle))
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
+    return quaternion_from_axis_angle([0, 0, 1], np.rad2deg(angle))
 
 
 @dataclass
@@ -101,7 +71,8 @@ def interpolate(waypoints: list[Waypoint], t: int) -> np.ndarray:
         if a.t <= t <= b.t:
             s = (t - a.t) / max(b.t - a.t, 1)
             xyz = a.xyz + s * (b.xyz - a.xyz)
-            return np.concatenate([xyz, slerp(a.quat, b.quat, s), [a.gripper + s * (b.gripper - a.gripper)]])
+            quat = quaternion_slerp(a.quat, b.quat, s)
+            return np.concatenate([xyz, quat, [a.gripper + s * (b.gripper - a.gripper)]])
     w = waypoints[-1]
     return np.concatenate([w.xyz, w.quat, [w.gripper]])
 
@@ -214,9 +185,9 @@ class TransferCubeExpert(AlohaWaypointExpert):
         cube[2] = CUBE_REST_Z
         l0, r0 = start[:3], start[8:11]
         lq0, rq0 = start[3:7], start[11:15]
-        carry_q = quat_mul(rq0, axis_angle_quat([0, 1, 0], -60))
-        pick_q = quat_mul(yaw_towards(1, cube), carry_q)
-        left_q = axis_angle_quat([1, 0, 0], 90)
+        carry_q = quaternion_multiply(rq0, quaternion_from_axis_angle([0, 1, 0], -60))
+        pick_q = quaternion_multiply(yaw_towards(1, cube), carry_q)
+        left_q = quaternion_from_axis_angle([1, 0, 0], 90)
         m = self.meet
         right = [
             Waypoint(0, r0, rq0, 0.0),
@@ -274,10 +245,11 @@ class InsertionExpert(AlohaWaypointExpert):
         peg[2], socket[2] = PEG_REST_Z, SOCKET_REST_Z
         l0, r0 = start[:3], start[8:11]
         lq0, rq0 = start[3:7], start[11:15]
-        rq = quat_mul(rq0, axis_angle_quat([0, 1, 0], -60))
-        lq = quat_mul(lq0, axis_angle_quat([0, 1, 0], 60))
+        rq = quaternion_multiply(rq0, quaternion_from_axis_angle([0, 1, 0], -60))
+        lq = quaternion_multiply(lq0, quaternion_from_axis_angle([0, 1, 0], 60))
         # grasp with the grippers turned towards the objects (reach), carry them back square
-        rq_pick, lq_pick = quat_mul(yaw_towards(1, peg), rq), quat_mul(yaw_towards(0, socket), lq)
+        rq_pick = quaternion_multiply(yaw_towards(1, peg), rq)
+        lq_pick = quaternion_multiply(yaw_towards(0, socket), lq)
         m = self.meet
         right = [
             Waypoint(0, r0, rq0, 0.0),
@@ -314,17 +286,15 @@ class InsertionExpert(AlohaWaypointExpert):
         if t == self.approach[0][0] or self._grasp is None:
             # peg pose in the right ee frame (the grasp), measured once: re-measuring it while the
             # peg is pushed against the socket would feed the push back into the target
-            ee_pos, ee_q = env.ee_frame(1)
-            self._grasp = (rotate(quat_conj(ee_q), peg_pos - ee_pos), quat_mul(quat_conj(ee_q), peg_q))
+            self._grasp = pose_in_frame(*env.ee_frame(1), peg_pos, peg_q)
         grasp_p, grasp_q = self._grasp
         (t0, d0), (t1, _), (t2, d2) = self.approach
         dist = d0 if t <= t1 else d0 + min((t - t1) / (t2 - t1), 1.0) * (d2 - d0)
-        want_peg_p = sock_pos + rotate(sock_q, np.array([dist, 0.0, 0.0]))
-        want_ee_q = quat_mul(sock_q, quat_conj(grasp_q))
-        want_ee_p = want_peg_p - rotate(want_ee_q, grasp_p)
+        want_peg_p = sock_pos + quaternion_rotate(sock_q, np.array([dist, 0.0, 0.0]))
+        want_ee_p, want_ee_q = parent_pose(want_peg_p, sock_q, grasp_p, grasp_q)  # peg = ee * grasp
         w = min((t - t0) / 30.0, 1.0)  # blend in from the scheduled pose
         action[8:11] = (1 - w) * action[8:11] + w * want_ee_p
-        action[11:15] = slerp(action[11:15], want_ee_q, w)
+        action[11:15] = quaternion_slerp(action[11:15], want_ee_q, w)
         return action
 
 

@@ -26,9 +26,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
+from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
+from lerobot_flowpolicies.spatial.rotations import canonical_quaternion, parent_pose  # noqa: E402
 from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 
 DT = 0.02  # 50 Hz control, as gym-aloha
@@ -64,22 +65,6 @@ def _assets_dir() -> Path:
     if spec is None or spec.origin is None:
         raise ImportError("aloha_3d needs gym-aloha's XML assets: install lerobot[aloha] (gym-aloha)")
     return Path(spec.origin).parent / "assets"
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, np.float64), np.asarray(b, np.float64))
-    return out
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]], dtype=np.float64)
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    out = np.empty(3)
-    mujoco.mju_rotVecQuat(out, np.asarray(v, np.float64), np.asarray(q, np.float64))
-    return out
 
 
 class Aloha3DEnv(gym.Env):
@@ -235,10 +220,7 @@ class Aloha3DEnv(gym.Env):
         """World (xyz, quat wxyz) of arm ``arm``'s end-effector (mocap-equivalent) frame."""
         b = self._gripper_body[arm]
         g_pos, g_quat = self._data.xpos[b], self._data.xquat[b]
-        rel_pos, rel_quat = self._weld_rel[arm]
-        # gripper = ee * rel  =>  ee = gripper * rel^-1
-        ee_quat = _quat_mul(g_quat, _quat_conj(rel_quat))
-        ee_pos = g_pos - _rotate(ee_quat, rel_pos)
+        ee_pos, ee_quat = parent_pose(g_pos, g_quat, *self._weld_rel[arm])  # gripper = ee * rel
         return ee_pos, ee_quat / np.linalg.norm(ee_quat)
 
     def ee_pose(self) -> np.ndarray:
@@ -246,7 +228,7 @@ class Aloha3DEnv(gym.Env):
         q14 = self.qpos14()
         for arm in range(2):
             pos, quat = self.ee_frame(arm)
-            quat = quat if quat[0] >= 0 else -quat  # one hemisphere: no sign flips in the data
+            quat = canonical_quaternion(quat)  # one hemisphere: no sign flips in the data
             out.append(np.concatenate([pos, quat, [np.clip(q14[6 + 7 * arm], 0.0, 1.0)]]))
         return np.concatenate(out).astype(np.float32)
 

@@ -411,30 +411,3 @@ def point_cloud_numpy(
     )
     return pts[0].numpy().astype(np.float32), mask[0].numpy()
 
-
-def rotation_matrix_to_6d(rotation: Tensor) -> Tensor:
-    """First two columns of R (..., 3, 3) -> (..., 6): the continuous 6D rotation representation."""
-    return torch.cat([rotation[..., :, 0], rotation[..., :, 1]], dim=-1)
-
-
-def rotation_6d_to_matrix(rot6d: Tensor) -> Tensor:
-    """Gram-Schmidt of (..., 6) -> (..., 3, 3)."""
-    a1, a2 = rot6d[..., :3], rot6d[..., 3:6]
-    b1 = torch.nn.functional.normalize(a1, dim=-1)
-    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
-    b3 = torch.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
-
-
-def quaternion_to_matrix(quat_wxyz: Tensor) -> Tensor:
-    """(..., 4) unit quaternions (w, x, y, z, MuJoCo order) -> (..., 3, 3)."""
-    q = torch.nn.functional.normalize(quat_wxyz, dim=-1)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))

@@ -92,6 +92,35 @@ def test_ee_control_tracks_a_target():
         assert obs["ee_pose"][8 * arm + 7] > 0.8  # opened
 
 
+@pytest.mark.parametrize("control", ["joint", "ee"])
+def test_ee_frame_is_mujocos_own_quaternion_composition_to_the_bit(control):
+    """ee = gripper * weld^-1, composed with MuJoCo's mju_* routines, gives the very bytes of ``ee_frame``
+    (which uses spatial.rotations): the observations do not depend on whose quaternion code runs."""
+    import mujoco
+
+    env = Aloha3DEnvConfig(task="AlohaInsertion-v0", control=control, **SMALL).make_single_env()
+    env.reset_physics(4)
+    if control == "joint":
+        action = env.qpos14() + np.array([0.3, -0.1, 0.2, 0.4, -0.3, 0.5, 0.0] * 2)
+    else:
+        action = env.ee_pose().astype(np.float64)
+        action[[0, 2, 8, 10]] += [0.03, -0.04, -0.03, 0.03]
+        action[3:7] = [0.96, 0.1, 0.2, 0.15]  # a turned, unnormalised target quaternion
+    for _ in range(5):
+        env.step_physics(action)
+    for arm in range(2):
+        b = env._gripper_body[arm]
+        rel_pos, rel_quat = env._weld_rel[arm]
+        conj, quat, offset = np.empty(4), np.empty(4), np.empty(3)
+        mujoco.mju_negQuat(conj, rel_quat)
+        mujoco.mju_mulQuat(quat, env.data.xquat[b], conj)
+        mujoco.mju_rotVecQuat(offset, rel_pos, quat)
+        pos, q = env.ee_frame(arm)
+        assert pos.tobytes() == (env.data.xpos[b] - offset).tobytes()
+        assert q.tobytes() == (quat / np.linalg.norm(quat)).tobytes()
+        assert abs(q[0]) < 0.999  # a real rotation, not the identity shortcut
+
+
 @pytest.mark.parametrize("markers", [True, False])
 def test_mocap_markers_option_decides_whether_the_targets_are_drawn(markers):
     """Moving only the mocap targets (no physics step) changes the wrist view exactly when markers are drawn."""

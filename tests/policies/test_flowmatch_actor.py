@@ -24,9 +24,7 @@ from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor impo
     euler_step,
     integrate_delta_positions,
     positions_to_step_deltas,
-    quaternion_to_6d,
     rectified_flow_interpolate,
-    rot6d_to_quaternion,
 )
 from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from tests.conftest import optimizer_step
@@ -264,15 +262,6 @@ def test_delta_mode_tokens_sit_where_the_deltas_lead():
     ee_now = torch.tensor([[[0.1, 0.6, 0.2]]])
     pos = model.token_positions(traj, ee_now)
     assert torch.allclose(pos[0, :, 0], torch.tensor([[0.11, 0.6, 0.2], [0.11, 0.61, 0.2]]), atol=1e-6)
-
-
-def test_rotation_6d_round_trip():
-    q = torch.nn.functional.normalize(torch.randn(200, 4), dim=-1)
-    q = torch.where(q[:, :1] < 0, -q, q)
-    back = rot6d_to_quaternion(quaternion_to_6d(q))
-    assert torch.allclose(back, q, atol=1e-5)
-    r6 = quaternion_to_6d(q)
-    assert torch.allclose(geometry.rotation_matrix_to_6d(geometry.rotation_6d_to_matrix(r6)), r6, atol=1e-5)
 
 
 def test_ee_quat_actions_round_trip_through_the_internal_trajectory():

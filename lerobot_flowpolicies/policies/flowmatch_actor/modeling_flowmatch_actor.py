@@ -28,7 +28,11 @@ from lerobot_flowpolicies.nn.ema import EMA, EMAInference
 from lerobot_flowpolicies.nn.image_backbones import ImageFeaturePyramid
 from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.nn.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
-from lerobot_flowpolicies.spatial.rotations import matrix_to_quaternion
+from lerobot_flowpolicies.spatial.rotations import (
+    orthonormalize_rotation_6d,
+    quaternion_to_6d,
+    rotation_6d_to_quaternion,
+)
 from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from lerobot_flowpolicies.policies.flowmatch_actor.language import (
     InstructionEncoder,
@@ -124,14 +128,6 @@ def rectified_flow_interpolate(x: Tensor, noise: Tensor, t: Tensor) -> tuple[Ten
 def euler_step(z: Tensor, velocity: Tensor, t: float, t_next: float) -> Tensor:
     """One Euler step of dz/dt = v from t down to t_next (< t)."""
     return z - (t - t_next) * velocity
-
-
-def quaternion_to_6d(quat_wxyz: Tensor) -> Tensor:
-    return geometry.rotation_matrix_to_6d(geometry.quaternion_to_matrix(quat_wxyz))
-
-
-def rot6d_to_quaternion(rot6d: Tensor) -> Tensor:
-    return matrix_to_quaternion(geometry.rotation_6d_to_matrix(rot6d))
 
 
 def _mlp(dim: int, out: int) -> nn.Sequential:
@@ -301,7 +297,7 @@ class FlowMatchActor3DModel(nn.Module):
             if self.mode == "ee_quat":
                 rot = quaternion_to_6d(per_arm[..., 3:7])
             else:  # re-orthonormalise a dataset's 6D
-                rot = geometry.rotation_matrix_to_6d(geometry.rotation_6d_to_matrix(per_arm[..., 3:9]))
+                rot = orthonormalize_rotation_6d(per_arm[..., 3:9])
             traj = torch.cat([pos, rot], dim=-1)
         grip = ((per_arm[..., -1:] - lo) / (hi - lo)).clamp(0, 1)
         return traj, grip
@@ -316,9 +312,9 @@ class FlowMatchActor3DModel(nn.Module):
         if self.mode == "delta_xyz":
             parts = [pos]
         elif self.mode == "ee_quat":
-            parts = [pos, rot6d_to_quaternion(traj[..., 3:9])]
+            parts = [pos, rotation_6d_to_quaternion(traj[..., 3:9])]
         else:
-            parts = [pos, geometry.rotation_matrix_to_6d(geometry.rotation_6d_to_matrix(traj[..., 3:9]))]
+            parts = [pos, orthonormalize_rotation_6d(traj[..., 3:9])]
         out = torch.cat(parts + [grip], dim=-1)
         return out.flatten(2)  # (B, T, action_dim)
 
