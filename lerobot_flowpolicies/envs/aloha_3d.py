@@ -29,6 +29,7 @@ from gymnasium import spaces  # noqa: E402
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
 from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
+from lerobot_flowpolicies.integration.keys import env_depth_key  # noqa: E402
 from lerobot_flowpolicies.spatial.rotations import canonical_quaternion, parent_pose  # noqa: E402
 from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 
@@ -127,7 +128,7 @@ class Aloha3DEnv(gym.Env):
             "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
         }
         for c in self.cameras:
-            obs[f"depth.{c}"] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
+            obs[env_depth_key(c)] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
             obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
             obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
         self.observation_space = spaces.Dict(obs)
