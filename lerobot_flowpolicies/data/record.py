@@ -379,8 +379,7 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.configs import parser
 
-    import lerobot_flowpolicies  # noqa: F401  (registers env types before parsing)
-
+    # our env types are registered: importing this module ran the package's registration (__init__.py)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     parser.wrap()(record)()
 

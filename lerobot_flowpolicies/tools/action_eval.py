@@ -45,7 +45,6 @@ def held_out_action_error(
     device: str = "cpu",
     weights: str = "ema",
 ) -> dict:
-    import lerobot_flowpolicies  # noqa: F401
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors

@@ -38,7 +38,6 @@ def flow_endpoint_error(
     device: str = "cpu",
     plan_sources: bool = False,
 ) -> dict:
-    import lerobot_flowpolicies  # noqa: F401
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
