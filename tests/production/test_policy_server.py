@@ -194,11 +194,11 @@ class LocalRollout:
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module", autouse=True)
 def checkout_stays_clean():
-    """LeRobot's server logs to logs/ in its working directory: every server and import here uses a tmp dir."""
+    """LeRobot's server logs to logs/ in its working directory: every server and import here runs in tmp."""
     before = set((REPO / "logs").glob("*"))
     yield
     left = sorted(str(p.relative_to(REPO)) for p in set((REPO / "logs").glob("*")) - before)
-    assert not left, f"the policy-server tests left {left} in the checkout; expected their logs under tmp dirs"
+    assert not left, f"the policy-server tests left {left} in the checkout; expected their logs in tmp dirs"
 
 
 @pytest.fixture(scope="module")
