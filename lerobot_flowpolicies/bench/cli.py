@@ -92,8 +92,8 @@ def cmd_latency(args: list[str]) -> int:
 
 
 def cmd_flow_error(args: list[str]) -> int:
-    from lerobot_flowpolicies.studies.flow_error import run_flow_errors
     from lerobot_flowpolicies.bench.report import generate
+    from lerobot_flowpolicies.studies.flow_error import run_flow_errors  # the one study the harness CLI runs
 
     cfg = _parse(FlowErrorConfig, args)
     run_flow_errors(cfg, args)

@@ -35,7 +35,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_flowpolicies.bench.configs import RunConfig
-from lerobot_flowpolicies.bench.machine import REPO_ROOT, git_commit, machine_info, package_versions, repo_relative
+from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions, repo_relative
 from lerobot_flowpolicies.bench.presets import PolicyPreset, cli_value, resolve_preset, select_input_features
 from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
 from lerobot_flowpolicies.bench.subproc import CommandResult, child_env, executable, run_command
@@ -60,14 +60,16 @@ class RunSpec:
     train_tasks: tuple[str, ...] = ()
 
     def run_id(self, protocol: str) -> str:
-        return "__".join(safe_name(x) for x in (protocol, self.preset.label, self.env, self.task, f"seed{self.seed}"))
+        parts = (protocol, self.preset.label, self.env, self.task, f"seed{self.seed}")
+        return "__".join(safe_name(x) for x in parts)
 
     def train_id(self, protocol: str) -> str:
         """The training's folder name: the run's own, or one per (preset, task set, seed) when multitask."""
         if not self.train_tasks:
             return self.run_id(protocol)
         tasks = f"multitask{len(self.train_tasks)}-{_digest(list(self.train_tasks))}"
-        return "__".join(safe_name(x) for x in (protocol, self.preset.label, self.env, tasks, f"seed{self.seed}"))
+        parts = (protocol, self.preset.label, self.env, tasks, f"seed{self.seed}")
+        return "__".join(safe_name(x) for x in parts)
 
 
 @dataclass
@@ -85,6 +87,13 @@ class Dataset:
     def recording(self) -> dict:
         """The recorder's own report (episode seeds used, rejected seeds, acceptance), if it wrote one."""
         return _read_json((self.source_root or self.root) / "meta" / "flowpolicies_recording.json") or {}
+
+    @property
+    def tried_seeds(self) -> set[int]:
+        """Every seed the recorder tried, accepted or rejected: none may come back as an eval or held-out
+        episode."""
+        rec = self.recording
+        return set(rec.get("episode_seeds", [])) | set(rec.get("rejected_seeds", []))
 
 
 @dataclass
@@ -158,6 +167,16 @@ def list_checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
+def _finished_training(run_dir: Path) -> TrainOutcome | None:
+    done = _read_json(run_dir / "train_done.json")
+    if done is None or not Path(done["checkpoint"]).exists():
+        return None
+    return TrainOutcome(Path(done["checkpoint"]), done["steps"], done["wall_s"], done["commands"],
+                        done.get("stopped_early", False), done.get("calibration"), done.get("metrics", {}),
+                        list_checkpoints(run_dir / "train"), done.get("budget", {}),
+                        done.get("resumed_from_step"), done.get("commit"))
+
+
 def _read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
@@ -203,9 +222,11 @@ class Bench:
 
     # -- helpers -------------------------------------------------------------------------------
     def _bar(self, desc: str, total: int | None = None):
-        return tqdm(total=total, desc=desc, unit="", leave=True, disable=not self.show_progress, dynamic_ncols=True)
+        return tqdm(total=total, desc=desc, unit="", leave=True, disable=not self.show_progress,
+                    dynamic_ncols=True)
 
-    def _run(self, cmd: list[str], log_path: Path, desc: str, pattern: bytes | None = None, **kw) -> CommandResult:
+    def _run(self, cmd: list[str], log_path: Path, desc: str, pattern: bytes | None = None,
+             **kw) -> CommandResult:
         if self.cfg.dry_run:
             print(shlex.join(cmd))
             return CommandResult(0, 0.0, False, log_path)
@@ -214,7 +235,8 @@ class Bench:
         return res
 
     def _fail(self, what: str, res: CommandResult) -> BenchError:
-        return BenchError(f"{what} failed (exit {res.returncode}); log {res.log_path}; last lines:\n{res.tail()}")
+        return BenchError(f"{what} failed (exit {res.returncode}); log {res.log_path}; "
+                          f"last lines:\n{res.tail()}")
 
     def result_path(self, run: RunSpec) -> Path:
         return self.results_dir / f"{run.run_id(self.cfg.name)}.json"
@@ -223,22 +245,33 @@ class Bench:
         return list(self.cfg.env_args)
 
     # -- 1. demonstrations ------------------------------------------------------------------------
-    def dataset_name(self, env: str, task: str) -> str:
+    def _episode_range(self, n_demos: int | None, seed_start: int | None) -> tuple[int, int]:
+        return (self.cfg.n_demos if n_demos is None else int(n_demos),
+                self.cfg.demo_seed_start if seed_start is None else int(seed_start))
+
+    def dataset_name(self, env: str, task: str, *, n_demos: int | None = None,
+                     seed_start: int | None = None) -> str:
+        n_demos, seed_start = self._episode_range(n_demos, seed_start)
         flow = "" if self.cfg.scene_flow else "_noflow"
         extra = ""
         if self.cfg.env_args or self.cfg.record_args:  # different recording flags -> a different dataset
             digest = hashlib.sha1(json.dumps(self.cfg.env_args + self.cfg.record_args).encode()).hexdigest()
             extra = f"_{digest[:8]}"
-        return safe_name(f"{env}_{task}_n{self.cfg.n_demos}_s{self.cfg.demo_seed_start}{flow}{extra}")
+        return safe_name(f"{env}_{task}_n{n_demos}_s{seed_start}{flow}{extra}")
 
-    def ensure_dataset(self, env: str, task: str) -> Dataset:
+    def ensure_dataset(self, env: str, task: str, *, n_demos: int | None = None,
+                       seed_start: int | None = None) -> Dataset:
+        """The protocol's demos of ``task``, recorded once and reused; ``n_demos`` / ``seed_start`` ask for
+        other episodes recorded the same way (a study's held-out episodes), cached under their own name."""
+        n_demos, seed_start = self._episode_range(n_demos, seed_start)
         if self.cfg.dry_run:
-            return self._ensure_dataset(env, task)
-        with _exclusive(self.work / "datasets" / f"{self.dataset_name(env, task)}.lock"):
-            return self._ensure_dataset(env, task)
+            return self._ensure_dataset(env, task, n_demos, seed_start)
+        name = self.dataset_name(env, task, n_demos=n_demos, seed_start=seed_start)
+        with _exclusive(self.work / "datasets" / f"{name}.lock"):
+            return self._ensure_dataset(env, task, n_demos, seed_start)
 
-    def _ensure_dataset(self, env: str, task: str) -> Dataset:
-        name = self.dataset_name(env, task)
+    def _ensure_dataset(self, env: str, task: str, n_demos: int, seed_start: int) -> Dataset:
+        name = self.dataset_name(env, task, n_demos=n_demos, seed_start=seed_start)
         root = self.work / "datasets" / name
         marker = self.work / "datasets" / f"{name}.done.json"
         repo_id = f"local/{name}"
@@ -247,8 +280,8 @@ class Bench:
             f"--env.type={env}",
             f"--env.task={task}",
             *self.env_args(),
-            f"--num_episodes={self.cfg.n_demos}",
-            f"--seed_start={self.cfg.demo_seed_start}",
+            f"--num_episodes={n_demos}",
+            f"--seed_start={seed_start}",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",
             f"--scene_flow={cli_value(self.cfg.scene_flow)}",
@@ -261,18 +294,20 @@ class Bench:
                            done.get("command"), done.get("wall_s"))
         if self.cfg.dry_run:
             print(shlex.join(cmd))
-            return Dataset(root, repo_id, {"total_frames": 100 * self.cfg.n_demos, "features": {}}, shlex.join(cmd), None)
+            guess = {"total_frames": 100 * n_demos, "features": {}}
+            return Dataset(root, repo_id, guess, shlex.join(cmd), None)
         _move_aside(root)
-        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({self.cfg.n_demos} demos)",
+        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({n_demos} demos)",
                         b"recording")
         if res.returncode != 0:
             raise self._fail(f"recording {task}", res)
         info = json.loads((root / "meta" / "info.json").read_text())
-        if info.get("total_episodes") != self.cfg.n_demos:
+        if info.get("total_episodes") != n_demos:
             raise BenchError(
-                f"recorder wrote {info.get('total_episodes')} episodes to {root}, expected {self.cfg.n_demos}"
+                f"recorder wrote {info.get('total_episodes')} episodes to {root}, expected {n_demos}"
             )
-        _write_json(marker, {"command": shlex.join(cmd), "wall_s": res.wall_s, "finished": dt.datetime.now().isoformat()})
+        _write_json(marker, {"command": shlex.join(cmd), "wall_s": res.wall_s,
+                             "finished": dt.datetime.now().isoformat()})
         ds = Dataset(root, repo_id, info, shlex.join(cmd), res.wall_s)
         self.check_seeds(ds)
         return ds
@@ -304,20 +339,21 @@ class Bench:
         with _exclusive(self.work / "datasets" / f"{name}.lock"):
             if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
                 _move_aside(root)
-                res = self._run(cmd, self.work / "logs" / f"merge_{name}.log", f"merge {len(tasks)} tasks' demos")
+                res = self._run(cmd, self.work / "logs" / f"merge_{name}.log",
+                                f"merge {len(tasks)} tasks' demos")
                 if res.returncode != 0:
                     raise self._fail(f"lerobot-edit-dataset merge of {[str(p.root) for p in parts]}", res)
                 episodes = json.loads((root / "meta" / "info.json").read_text()).get("total_episodes")
                 if episodes != len(tasks) * self.cfg.n_demos:
-                    raise BenchError(f"merge wrote {episodes} episodes to {root}, expected {len(tasks)} x {self.cfg.n_demos}")
+                    raise BenchError(f"merge wrote {episodes} episodes to {root}, "
+                                     f"expected {len(tasks)} x {self.cfg.n_demos}")
                 _write_json(marker, {"command": shlex.join(cmd), "tasks": tasks, "wall_s": res.wall_s})
         merged.info = json.loads((root / "meta" / "info.json").read_text())
         return merged
 
     def check_seeds(self, ds: Dataset) -> None:
         """Eval seeds must never coincide with a seed the recorder tried (accepted or rejected)."""
-        rec = ds.recording
-        tried = set(rec.get("episode_seeds", [])) | set(rec.get("rejected_seeds", []))
+        tried = ds.tried_seeds
         lo, hi = self.cfg.eval_seed_start, self.cfg.eval_seed_start + self.cfg.n_eval_episodes - 1
         clash = sorted(s for s in tried if lo <= s <= hi)
         if clash:
@@ -372,7 +408,8 @@ class Bench:
         with _exclusive(ds.root.parent / f"{name}.lock"):
             if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
                 _move_aside(root)
-                res = self._run(cmd, self.work / "logs" / f"view_{name}.log", f"dataset view ({len(keep)} columns)")
+                res = self._run(cmd, self.work / "logs" / f"view_{name}.log",
+                                f"dataset view ({len(keep)} columns)")
                 if res.returncode != 0:
                     raise self._fail(f"lerobot-edit-dataset remove_feature on {ds.root}", res)
                 _write_json(marker, {"command": shlex.join(cmd), "dropped": drop, "wall_s": res.wall_s})
@@ -395,7 +432,8 @@ class Bench:
             feats = select_input_features(ds.info["features"], p.input_keys, p.exclude_input_keys)
             cmd.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
         elif p.input_keys:  # dry run before recording: show what will be selected
-            cmd.append(f"--policy.input_features=<{p.input_keys} minus {p.exclude_input_keys}, from the dataset>")
+            cmd.append(f"--policy.input_features=<{p.input_keys} minus {p.exclude_input_keys}, "
+                       "from the dataset>")
         train = {
             "batch_size": self.cfg.batch_size,
             "num_workers": self.cfg.num_workers,
@@ -459,7 +497,8 @@ class Bench:
             if m:
                 marks.append((int(m.group(1)), t))
 
-        res = self._run(cmd, run_dir / "calibration.log", f"calibrate {run.preset.label}", b"Training", on_line=on_line)
+        res = self._run(cmd, run_dir / "calibration.log", f"calibrate {run.preset.label}", b"Training",
+                        on_line=on_line)
         if res.returncode != 0:
             raise self._fail(f"calibration training of {run.preset.label}", res)
         if self.cfg.dry_run:
@@ -475,7 +514,8 @@ class Bench:
             startup = max(0.0, first[1] - first[0] / rate)
         # Startup also includes the exit (writing the final checkpoint): measure it from the wall.
         startup = max(startup, res.wall_s - n / rate)
-        cal = {"steps_per_s": rate, "startup_s": startup, "steps": n, "wall_s": res.wall_s, "command": shlex.join(cmd)}
+        cal = {"steps_per_s": rate, "startup_s": startup, "steps": n, "wall_s": res.wall_s,
+               "command": shlex.join(cmd)}
         _write_json(run_dir / "calibration.json", cal)
         shutil.rmtree(out, ignore_errors=True)
         return cal
@@ -498,16 +538,20 @@ class Bench:
         step, model = ckpts[-1]
         return plan, step, model
 
+    def train_run_dir(self, run: RunSpec) -> Path:
+        """Where the run's training lives (shared by a multitask protocol's runs)."""
+        return self.work / "runs" / run.train_id(self.cfg.name)
+
+    def finished_training(self, run: RunSpec) -> TrainOutcome | None:
+        """The run's finished training (``train_done.json`` and its final checkpoint), None when there is
+        none."""
+        return _finished_training(self.train_run_dir(run))
+
     def train(self, run: RunSpec, ds: Dataset, run_dir: Path) -> TrainOutcome:
-        done = _read_json(run_dir / "train_done.json")
+        finished = _finished_training(run_dir)
+        if finished is not None:
+            return finished
         train_dir = run_dir / "train"
-        if done is not None:
-            ckpts = list_checkpoints(train_dir)
-            final = Path(done["checkpoint"])
-            if final.exists():
-                return TrainOutcome(final, done["steps"], done["wall_s"], done["commands"], done.get("stopped_early", False),
-                                    done.get("calibration"), done.get("metrics", {}), ckpts, done.get("budget", {}),
-                                    done.get("resumed_from_step"), done.get("commit"))
         resume = self.resumable(run, ds, run_dir)
         if resume is not None:
             # An interrupted run (session end, crash, Ctrl-C): continue from its newest checkpoint with
@@ -516,7 +560,8 @@ class Bench:
             # LeRobot's own policies may differ slightly (their data order restarts at the epoch).
             plan, resumed_from, model = resume
             steps, calibration, budget = plan["steps"], plan["calibration"], plan["budget"]
-            cmd = [executable("lerobot-train"), f"--config_path={model / 'train_config.json'}", "--resume=true"]
+            cmd = [executable("lerobot-train"), f"--config_path={model / 'train_config.json'}",
+                   "--resume=true"]
             commands = plan["commands"] = [*plan["commands"], shlex.join(cmd)]
             spent = float(plan.get("wall_s_spent", 0.0))
             print(f"{run.run_id(self.cfg.name)}: resuming from step {resumed_from} of {steps} ({model})")
@@ -528,7 +573,8 @@ class Bench:
             if self.fixed_steps(run) is not None:
                 budget = {"steps": steps, "epochs": None, "wall_s": None, "fixed": True}
             else:
-                budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs, "wall_s": wall_budget}
+                budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs,
+                          "wall_s": wall_budget}
             commands: list[str] = []
             calibration = None
             save_freq = int(self.cfg.save_freq)
@@ -547,7 +593,8 @@ class Bench:
             cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
             commands.append(shlex.join(cmd))
             plan = {"steps": steps, "save_freq": save_freq, "log_freq": log_freq, "command": shlex.join(cmd),
-                    "calibration": calibration, "budget": budget, "commands": commands, "commit": git_commit()}
+                    "calibration": calibration, "budget": budget, "commands": commands,
+                    "commit": git_commit()}
         # the watchdog's budget counts the wall time earlier attempts already used
         wall_budget = self.wall_budget(run)
         deadline = wall_budget * self.cfg.wall_tolerance - spent if wall_budget else None
@@ -583,11 +630,12 @@ class Bench:
         final_step, final = ckpts[-1]
         stopped = res.interrupted or final_step < steps
         wall = spent + res.wall_s
-        outcome = TrainOutcome(final, final_step, wall, commands, stopped, calibration, dict(last_metrics), ckpts, budget,
-                               resumed_from, plan.get("commit"))
+        outcome = TrainOutcome(final, final_step, wall, commands, stopped, calibration, dict(last_metrics),
+                               ckpts, budget, resumed_from, plan.get("commit"))
         _write_json(run_dir / "train_done.json", {
             "checkpoint": str(final), "steps": final_step, "wall_s": wall, "commands": commands,
-            "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics, "budget": budget,
+            "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics,
+            "budget": budget,
             "resumed_from_step": resumed_from, "commit": outcome.commit,
         })
         return outcome
@@ -609,7 +657,8 @@ class Bench:
             *self.cfg.eval_args,
         ]
 
-    def evaluate(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int, desc: str) -> tuple[dict, str, float]:
+    def evaluate(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int,
+                 desc: str) -> tuple[dict, str, float]:
         """(eval_info.json, command, wall seconds); reuses a finished evaluation."""
         cmd = self.eval_command(run, checkpoint, out_dir, n_episodes)
         info_path = out_dir / "eval_info.json"
@@ -637,7 +686,8 @@ class Bench:
             "n_demos": c.n_demos, "demo_seed_start": c.demo_seed_start, "scene_flow": c.scene_flow,
             "train_steps": c.train_steps, "train_epochs": c.train_epochs, "train_wall_s": c.train_wall_s,
             "batch_size": self.batch_size_for(run), "n_eval_episodes": c.n_eval_episodes,
-            "eval_seed_start": c.eval_seed_start, "env_args": list(c.env_args), "train_args": list(c.train_args),
+            "eval_seed_start": c.eval_seed_start, "env_args": list(c.env_args),
+            "train_args": list(c.train_args),
             "policy_overrides": run.preset.policy_overrides, "curve_eval_episodes": c.curve_eval_episodes,
             "save_freq": c.save_freq,
             # only when listed, so adding a fixed count for one preset leaves the others' rows current
@@ -647,7 +697,8 @@ class Bench:
 
     def is_done(self, run: RunSpec) -> bool:
         existing = _read_json(self.result_path(run))
-        return bool(existing) and not self.cfg.force and existing.get("protocol_key") == _jsonable(self.protocol_key(run))
+        current = _jsonable(self.protocol_key(run))
+        return bool(existing) and not self.cfg.force and existing.get("protocol_key") == current
 
     def run_one(self, run: RunSpec) -> dict:
         t0 = time.monotonic()
@@ -658,7 +709,7 @@ class Bench:
         source = self.ensure_merged_dataset(run.env, list(run.train_tasks)) if run.train_tasks else ds
         train_ds, kept = self.training_view(source, run.preset)
         # multitask: one training shared by the tasks' runs (the first trains, the others reuse it)
-        outcome = self.train(run, train_ds, self.work / "runs" / run.train_id(self.cfg.name))
+        outcome = self.train(run, train_ds, self.train_run_dir(run))
         info, eval_cmd, eval_wall = self.evaluate(
             run, outcome.checkpoint, run_dir / "eval", self.cfg.n_eval_episodes,
             f"eval {run.preset.label} {run.task} ({self.cfg.n_eval_episodes} ep)")
@@ -677,8 +728,10 @@ class Bench:
                     run, ckpt, run_dir / f"eval_step{step:08d}", self.cfg.curve_eval_episodes,
                     f"curve eval step {step}")
                 commands.append(c_cmd)
-                curve.append({"step": step, "success_rate": _rate(c_info), "n_episodes": c_info["overall"].get("n_episodes")})
-            curve.append({"step": outcome.steps, "success_rate": _rate(info), "n_episodes": overall.get("n_episodes")})
+                curve.append({"step": step, "success_rate": _rate(c_info),
+                              "n_episodes": c_info["overall"].get("n_episodes")})
+            curve.append({"step": outcome.steps, "success_rate": _rate(info),
+                          "n_episodes": overall.get("n_episodes")})
 
         per_episode = [ep for t in info.get("per_task", []) for ep in _episodes(t)]
         eval_commit = git_commit()
@@ -749,8 +802,8 @@ class Bench:
                 continue
             print(f"[{i}/{len(runs)}] {rid}")
             row = self.run_one(run)
-            print(f"[{i}/{len(runs)}] {rid}: success {row['success_rate']:.2f} over {row['n_eval_episodes']} episodes "
-                  f"after {row['train_steps']} steps ({row['train_wall_s']:.0f} s training)")
+            print(f"[{i}/{len(runs)}] {rid}: success {row['success_rate']:.2f} over {row['n_eval_episodes']} "
+                  f"episodes after {row['train_steps']} steps ({row['train_wall_s']:.0f} s training)")
             rows.append(row)
         return rows
 

@@ -7,29 +7,16 @@ next to the error of predicting no motion. One JSON per run under ``docs/results
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as dt
-import json
 import shlex
 from pathlib import Path
 
-from lerobot_flowpolicies.bench.configs import FlowErrorConfig, RunConfig
+from lerobot_flowpolicies.bench.configs import FlowErrorConfig
 from lerobot_flowpolicies.bench.machine import git_commit, machine_info, repo_relative
 from lerobot_flowpolicies.bench.results import safe_name, write_result
 from lerobot_flowpolicies.bench.runner import Bench, BenchError, RunSpec, plan_runs
 
 FLOW_ERROR_DIR = "flow"
-
-
-def heldout_bench(cfg: FlowErrorConfig) -> Bench:
-    """A Bench whose "demos" are the held-out episodes (so they are recorded and cached the same way)."""
-    run_fields = {f.name for f in dataclasses.fields(RunConfig)}
-    base = {k: v for k, v in dataclasses.asdict(cfg).items() if k in run_fields}
-    return Bench(RunConfig(**{**base, "n_demos": cfg.heldout_episodes, "demo_seed_start": cfg.heldout_seed_start}))
-
-
-def _tried_seeds(recording: dict) -> set[int]:
-    return set(recording.get("episode_seeds", [])) | set(recording.get("rejected_seeds", []))
 
 
 def flow_error_path(cfg: FlowErrorConfig, run: RunSpec) -> Path:
@@ -41,24 +28,26 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
 
     bench = Bench(cfg)
     run_id = run.run_id(cfg.name)
-    done = Path(cfg.work_dir) / "runs" / run_id / "train_done.json"
+    training = bench.finished_training(run)
     trained_by = bench.result_path(run)
-    if not done.is_file():
+    if training is None:
         raise BenchError(
-            f"{run_id}: no finished training under {done.parent} (train_done.json missing); train it first with "
-            f"`flowpolicies-bench run --config_path=configs/protocols/{cfg.name}.json --policies='[{run.preset.label}]' "
+            f"{run_id}: no finished training under {bench.train_run_dir(run)} (train_done.json or its "
+            f"checkpoint missing); train it first with `flowpolicies-bench run "
+            f"--config_path=configs/protocols/{cfg.name}.json --policies='[{run.preset.label}]' "
             f"--tasks='[{run.task}]' --seeds='[{run.seed}]'`"
         )
-    training = json.loads(done.read_text())
-    checkpoint = Path(training["checkpoint"])
     demos = bench.ensure_dataset(run.env, run.task)
-    heldout = heldout_bench(cfg).ensure_dataset(run.env, run.task)
-    clash = sorted(_tried_seeds(demos.recording) & _tried_seeds(heldout.recording))
+    # held-out episodes: recorded and cached like the demos, from seeds of their own
+    heldout = bench.ensure_dataset(run.env, run.task, n_demos=cfg.heldout_episodes,
+                                   seed_start=cfg.heldout_seed_start)
+    clash = sorted(demos.tried_seeds & heldout.tried_seeds)
     if clash:
         raise BenchError(f"held-out seeds {clash[:5]} were also tried for the demos of {demos.root}: "
                          "raise --heldout_seed_start")
-    result = flow_endpoint_error(checkpoint, heldout.root, heldout.repo_id, batch_size=cfg.flow_batch_size,
-                                 seed=run.seed, device=cfg.device, plan_sources=cfg.plan_sources)
+    result = flow_endpoint_error(training.checkpoint, heldout.root, heldout.repo_id,
+                                 batch_size=cfg.flow_batch_size, seed=run.seed, device=cfg.device,
+                                 plan_sources=cfg.plan_sources)
     return {
         "kind": "flow_error",
         "policy": run.preset.policy_type,
@@ -73,10 +62,11 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         "seed": run.seed,
         "heldout_seeds": heldout.recording.get("episode_seeds"),
         "dataset": heldout.repo_id,
-        **{k: result[k] for k in ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm", "num_inference_steps",
-                                  "action_l1_by_plan") if k in result},
-        "train_steps": training["steps"],
-        "commands": [c for c in (heldout.record_command,) if c] + [shlex.join(["flowpolicies-bench", "flow-error", *argv])],
+        **{k: result[k] for k in ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm",
+                                  "num_inference_steps", "action_l1_by_plan") if k in result},
+        "train_steps": training.steps,
+        "commands": [c for c in (heldout.record_command,) if c]
+        + [shlex.join(["flowpolicies-bench", "flow-error", *argv])],
         "commit": git_commit(),
         "machine": machine_info(),
         "created": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
@@ -96,7 +86,8 @@ def run_flow_errors(cfg: FlowErrorConfig, argv: list[str]) -> list[dict]:
             continue
         row = measure(cfg, run, argv)
         write_result(row, flow_error_path(cfg, run))
-        print(f"{label} / {run.task}: flow EPE {row['flow_epe_mm']:.2f} mm (zero flow {row['zero_flow_epe_mm']:.2f} mm) "
+        print(f"{label} / {run.task}: flow EPE {row['flow_epe_mm']:.2f} mm "
+              f"(zero flow {row['zero_flow_epe_mm']:.2f} mm) "
               f"over {row['frames']} held-out frames -> {flow_error_path(cfg, run)}")
         rows.append(row)
     return rows
