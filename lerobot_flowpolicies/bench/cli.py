@@ -21,7 +21,13 @@ import shlex
 import sys
 from pathlib import Path
 
-from lerobot_flowpolicies.bench.configs import FlowErrorConfig, LatencyConfig, QuickstartConfig, ReportConfig, RunConfig
+from lerobot_flowpolicies.bench.configs import (
+    FlowErrorConfig,
+    LatencyConfig,
+    QuickstartConfig,
+    ReportConfig,
+    RunConfig,
+)
 from lerobot_flowpolicies.bench.extends import resolved_protocol_file
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
 from lerobot_flowpolicies.bench.shipped import shipped_path

@@ -7,6 +7,7 @@ and replaces the text between ``<!-- name:start -->`` / ``<!-- name:end -->`` ma
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import statistics
@@ -219,10 +220,8 @@ def declared_tasks(preset: str, env: str, rows: list[dict], protocols_dir: Path 
     if tasks and env == "metaworld_3d":
         from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
 
-        try:
+        with contextlib.suppress(ValueError):
             tasks = expand_metaworld_tasks(",".join(tasks))
-        except ValueError:
-            pass
     return list(dict.fromkeys(tasks)) or sorted({r["task"] for r in rows})
 
 

@@ -7,6 +7,7 @@ in it drive our own progress bar; an optional deadline interrupts the process gr
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import selectors
@@ -103,11 +104,9 @@ def run_command(
                     now = time.monotonic() - start
                     for seg in segments:
                         if progress is not None and (progress_pattern is None or progress_pattern in seg):
-                            m = None
-                            for m in _TQDM.finditer(seg):
-                                pass
-                            if m is not None:
-                                n, total = int(m.group(1)), int(m.group(2))
+                            matches = list(_TQDM.finditer(seg))
+                            if matches:  # the segment's last bar update
+                                n, total = int(matches[-1].group(1)), int(matches[-1].group(2))
                                 if total and progress.total != total:
                                     progress.reset(total=total)
                                 progress.n = n
@@ -117,16 +116,14 @@ def run_command(
                 elif proc.poll() is not None:
                     break
                 elapsed = time.monotonic() - start
-                if deadline_s is not None and elapsed > deadline_s and proc.poll() is None:
-                    if stop_sent_at is None or (elapsed - stop_sent_at > grace_s and signals):
-                        sig = signals.pop(0) if signals else signal.SIGKILL
-                        interrupted = True
-                        stop_sent_at = elapsed
-                        log.write(f"\n[bench] deadline {deadline_s:.0f}s reached: sending {sig.name}\n".encode())
-                        try:
-                            os.killpg(proc.pid, sig)
-                        except ProcessLookupError:
-                            pass
+                if (deadline_s is not None and elapsed > deadline_s and proc.poll() is None
+                        and (stop_sent_at is None or (elapsed - stop_sent_at > grace_s and signals))):
+                    sig = signals.pop(0) if signals else signal.SIGKILL
+                    interrupted = True
+                    stop_sent_at = elapsed
+                    log.write(f"\n[bench] deadline {deadline_s:.0f}s reached: sending {sig.name}\n".encode())
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(proc.pid, sig)
         finally:
             if proc.poll() is None and not interrupted:
                 # The harness itself is exiting (Ctrl-C, error): do not leave the child running.

@@ -149,7 +149,7 @@ def test_documented_flag_commands_run_as_written(capsys, dataset_root, tmp_path)
         words = [f"--dataset_root={dataset_root}" if w.startswith("--dataset_root=") else w for w in words]
         assert words and (PRESET_DIR / f"{words[0]}.json").exists(), f"{where}: no shipped preset {words[0]!r}"
         outputs.append(flags_output(capsys, *words))
-    for (where, _, rest), words in zip(calls, shell_words(outputs, tmp_path), strict=True):
+    for (_, _, rest), words in zip(calls, shell_words(outputs, tmp_path), strict=True):
         if not any(w.startswith("--dataset.repo_id=") for w in rest):
             rest = [*rest, "--dataset.repo_id=local/x"]
         parse_train_config([*words, *rest])

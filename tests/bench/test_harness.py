@@ -14,9 +14,26 @@ import pytest
 from lerobot_flowpolicies.bench import report
 from lerobot_flowpolicies.bench.configs import RunConfig
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
-from lerobot_flowpolicies.bench.presets import cli_value, load_preset_file, resolve_preset, select_input_features
-from lerobot_flowpolicies.bench.results import REQUIRED, ResultSchemaError, load_results, validate_row, write_result
-from lerobot_flowpolicies.bench.runner import Bench, BenchError, Dataset, RunSpec, parse_train_metrics, plan_runs
+from lerobot_flowpolicies.bench.presets import (
+    cli_value,
+    load_preset_file,
+    resolve_preset,
+    select_input_features,
+)
+from lerobot_flowpolicies.bench.results import (
+    REQUIRED,
+    ResultSchemaError,
+    load_results,
+    validate_row,
+    write_result,
+)
+from lerobot_flowpolicies.bench.runner import (
+    Bench,
+    BenchError,
+    Dataset,
+    parse_train_metrics,
+    plan_runs,
+)
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
 
 BIN = Path(sys.executable).parent
@@ -616,7 +633,7 @@ def test_a_quickstart_row_is_reported_with_its_own_command_and_wall_time(tmp_pat
 def test_the_report_reads_the_shipped_protocols():
     from lerobot_flowpolicies.bench.shipped import configs_root
 
-    assert report.PROTOCOLS_DIR == configs_root() / "protocols"
+    assert configs_root() / "protocols" == report.PROTOCOLS_DIR
     assert (report.PROTOCOLS_DIR / "cpu.json").exists()
 
 
