@@ -83,10 +83,14 @@ def _concat_same_type_method(original):
 
 
 def _arrow_array_method(features):
-    extension_types = {2: features.Array2DExtensionType, 3: features.Array3DExtensionType,
-                       4: features.Array4DExtensionType, 5: features.Array5DExtensionType}
+    extension_types = {
+        2: features.Array2DExtensionType,
+        3: features.Array3DExtensionType,
+        4: features.Array4DExtensionType,
+        5: features.Array5DExtensionType,
+    }
 
-    def __arrow_array__(self, type=None):  # noqa: A002 (pyarrow's protocol names it so)
+    def __arrow_array__(self, type=None):  # noqa: A002, N807 (pyarrow's protocol names it so)
         data = self._data
         pa = features.pa
         if isinstance(type, features._ArrayXDExtensionType):

@@ -12,12 +12,13 @@ end-point error. Trajectories are exaggerated x5 in the PNGs: Meta-World moves <
 import argparse
 from pathlib import Path
 
-import lerobot_flowpolicies  # noqa: F401  (registers 3dfdp)
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
 
+import lerobot_flowpolicies  # noqa: F401  (registers 3dfdp)
 from lerobot_flowpolicies.integration.keys import OBS_POINT_CLOUD, extrinsics_key, intrinsics_key, rgb_key
+from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.tools.flow_viz import (
     endpoint_error_mm,
     predict_flow_for_frame,
@@ -25,7 +26,6 @@ from lerobot_flowpolicies.tools.flow_viz import (
     render_flow_quiver,
     write_flow_rrd,
 )
-from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 
 parser = argparse.ArgumentParser()
 parser.add_argument("checkpoint")
@@ -41,21 +41,44 @@ args = parser.parse_args()
 policy = FlowDiffusion3DPolicy.from_pretrained(args.checkpoint).eval()
 pre, _ = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
 meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
-ds = LeRobotDataset(args.repo_id, root=args.root, episodes=[args.episode],
-                    delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+ds = LeRobotDataset(
+    args.repo_id,
+    root=args.root,
+    episodes=[args.episode],
+    delta_timestamps=resolve_delta_timestamps(policy.config, meta),
+)
 frame = ds[args.frame]
 flow = predict_flow_for_frame(policy, pre, frame, seed=0)
 cloud = frame[OBS_POINT_CLOUD][-1].numpy()  # current step of the n_obs_steps history
 out = Path(args.out)
 epe = endpoint_error_mm(flow["pred"], flow["gt"], flow["valid"])
-render_flow_quiver(flow["query_points"], flow["pred"], flow["gt"], flow["valid"], point_cloud=cloud,
-                   path=out / "flow_quiver.png", exaggerate=args.exaggerate,
-                   title=f"episode {args.episode} frame {args.frame}")
+render_flow_quiver(
+    flow["query_points"],
+    flow["pred"],
+    flow["gt"],
+    flow["valid"],
+    point_cloud=cloud,
+    path=out / "flow_quiver.png",
+    exaggerate=args.exaggerate,
+    title=f"episode {args.episode} frame {args.frame}",
+)
 cam = args.camera
 if rgb_key(cam) in frame and intrinsics_key(cam) in frame:
-    render_flow_overlay(frame[rgb_key(cam)][-1].numpy(), flow["query_points"], flow["pred"],
-                        frame[intrinsics_key(cam)][-1].numpy(), frame[extrinsics_key(cam)][-1].numpy(),
-                        gt_displacements=flow["gt"], valid=flow["valid"], path=out / "flow_overlay.png",
-                        exaggerate=args.exaggerate, title=f"{cam}, frame {args.frame}")
-write_flow_rrd(out / "flow.rrd", flow["query_points"], flow["pred"], flow["gt"], flow["valid"], point_cloud=cloud)
-print(f"end-point error {epe:.2f} mm over {int(flow['valid'].sum())} valid (step, query) entries; wrote {out}/")
+    render_flow_overlay(
+        frame[rgb_key(cam)][-1].numpy(),
+        flow["query_points"],
+        flow["pred"],
+        frame[intrinsics_key(cam)][-1].numpy(),
+        frame[extrinsics_key(cam)][-1].numpy(),
+        gt_displacements=flow["gt"],
+        valid=flow["valid"],
+        path=out / "flow_overlay.png",
+        exaggerate=args.exaggerate,
+        title=f"{cam}, frame {args.frame}",
+    )
+write_flow_rrd(
+    out / "flow.rrd", flow["query_points"], flow["pred"], flow["gt"], flow["valid"], point_cloud=cloud
+)
+print(
+    f"end-point error {epe:.2f} mm over {int(flow['valid'].sum())} valid (step, query) entries; wrote {out}/"
+)

@@ -60,10 +60,23 @@ def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict
     return proc
 
 
-def eval_one_episode(policy_path, env_args: list[str], out_dir: Path, *extra: str, timeout: float = 900) -> dict:
+def eval_one_episode(
+    policy_path, env_args: list[str], out_dir: Path, *extra: str, timeout: float = 900
+) -> dict:
     """`lerobot-eval` one episode of ``policy_path`` on CPU; returns eval_info.json after checking it counted it."""
-    run_cli(["lerobot-eval", f"--policy.path={policy_path}", *env_args, "--eval.n_episodes=1", "--eval.batch_size=1",
-             "--policy.device=cpu", f"--output_dir={out_dir}", *extra], timeout=timeout)
+    run_cli(
+        [
+            "lerobot-eval",
+            f"--policy.path={policy_path}",
+            *env_args,
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            f"--output_dir={out_dir}",
+            *extra,
+        ],
+        timeout=timeout,
+    )
     info = json.loads(next(Path(out_dir).rglob("eval_info.json")).read_text())
     assert info["overall"]["n_episodes"] == 1
     return info
@@ -74,8 +87,15 @@ def metaworld_dataset(tmp_path_factory) -> Path:
     """2 scripted drawer-open episodes at 64x64 with 512-point clouds and scene flow (repo local/mw_test)."""
     root = tmp_path_factory.mktemp("datasets") / "mw_test"
     run_cli(
-        ["flowpolicies-record", *METAWORLD_TEST_ENV_ARGS, "--num_episodes=2", "--seed_start=0",
-         "--dataset.repo_id=local/mw_test", f"--dataset.root={root}", "--scene_flow=true"]
+        [
+            "flowpolicies-record",
+            *METAWORLD_TEST_ENV_ARGS,
+            "--num_episodes=2",
+            "--seed_start=0",
+            "--dataset.repo_id=local/mw_test",
+            f"--dataset.root={root}",
+            "--scene_flow=true",
+        ]
     )
     return root
 
@@ -98,13 +118,22 @@ def tiny_training(metaworld_dataset, tmp_path_factory):
         if policy_type not in cache:
             base = tmp_path_factory.mktemp(f"tiny_{policy_type}")
             repo_id = f"user/{policy_type}_hub_test"
-            args = [a for a in train_args(policy_type, metaworld_dataset, base / "train", steps=2, save_freq=2)
-                    if a != "--policy.push_to_hub=false"] + ["--policy.push_to_hub=true", f"--policy.repo_id={repo_id}"]
+            args = [
+                a
+                for a in train_args(policy_type, metaworld_dataset, base / "train", steps=2, save_freq=2)
+                if a != "--policy.push_to_hub=false"
+            ] + ["--policy.push_to_hub=true", f"--policy.repo_id={repo_id}"]
             capture = base / "hub"
-            run_cli(["python", "-m", "tests.production.hub_capture", str(capture), *args], timeout=600,
-                    env={"PYTHONPATH": str(REPO)})
+            run_cli(
+                ["python", "-m", "tests.production.hub_capture", str(capture), *args],
+                timeout=600,
+                env={"PYTHONPATH": str(REPO)},
+            )
             cache[policy_type] = SimpleNamespace(
-                train_args=args, repo_id=repo_id, capture=capture, pushed=capture / repo_id,
+                train_args=args,
+                repo_id=repo_id,
+                capture=capture,
+                pushed=capture / repo_id,
                 checkpoint=base / "train" / "checkpoints" / "last" / "pretrained_model",
             )
         return cache[policy_type]

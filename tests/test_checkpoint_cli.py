@@ -4,15 +4,27 @@ import json
 
 import pytest
 
-from lerobot_flowpolicies.integration.checkpoint_cli import dataset_options, emit_json, int_list, parse_checkpoint_args
+from lerobot_flowpolicies.integration.checkpoint_cli import (
+    dataset_options,
+    emit_json,
+    int_list,
+    parse_checkpoint_args,
+)
 
 
 def test_parse_checkpoint_args(capsys):
     ckpt, opts = parse_checkpoint_args(["ck", "--dataset.root=/d", "--episodes=1,2", "--note=a=b"], "usage")
     assert ckpt == "ck" and opts == {"dataset.root": "/d", "episodes": "1,2", "note": "a=b"}
     assert int_list(opts["episodes"]) == [1, 2] and int_list(None) is None
-    assert dataset_options(opts, batch_size=8) == {"dataset_root": "/d", "repo_id": "local/dataset", "episodes": [1, 2],
-                                                   "max_frames": None, "batch_size": 8, "seed": 0, "device": "cpu"}
+    assert dataset_options(opts, batch_size=8) == {
+        "dataset_root": "/d",
+        "repo_id": "local/dataset",
+        "episodes": [1, 2],
+        "max_frames": None,
+        "batch_size": 8,
+        "seed": 0,
+        "device": "cpu",
+    }
     with pytest.raises(SystemExit) as e:
         parse_checkpoint_args(["--dataset.root=/d"], "usage: CKPT --dataset.root=DIR")
     assert e.value.code == 2 and "usage: CKPT" in capsys.readouterr().err

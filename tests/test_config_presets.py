@@ -27,19 +27,40 @@ CONFIGS = [FlowDiffusion3DConfig, FlowMatchActor3DConfig, H3DPConfig]
 # Each policy's defaults as its config declared them before the fields were shared (written out by hand).
 DEFAULTS_BEFORE = {
     FlowDiffusion3DConfig: {
-        "optimizer_lr": 1e-4, "optimizer_betas": (0.95, 0.999), "optimizer_eps": 1e-8,
-        "optimizer_weight_decay": 1e-6, "optimizer_grad_clip_norm": 10.0, "scheduler_name": "cosine",
-        "scheduler_warmup_steps": 500, "use_ema": True, "ema_power": 0.75, "ema_max_decay": 0.9999,
+        "optimizer_lr": 1e-4,
+        "optimizer_betas": (0.95, 0.999),
+        "optimizer_eps": 1e-8,
+        "optimizer_weight_decay": 1e-6,
+        "optimizer_grad_clip_norm": 10.0,
+        "scheduler_name": "cosine",
+        "scheduler_warmup_steps": 500,
+        "use_ema": True,
+        "ema_power": 0.75,
+        "ema_max_decay": 0.9999,
     },
     FlowMatchActor3DConfig: {
-        "optimizer_lr": 1e-4, "optimizer_betas": (0.9, 0.95), "optimizer_eps": 1e-8,
-        "optimizer_weight_decay": 1e-10, "optimizer_grad_clip_norm": 10.0, "scheduler_name": None,
-        "scheduler_warmup_steps": 500, "use_ema": False, "ema_power": 2 / 3, "ema_max_decay": 0.9999,
+        "optimizer_lr": 1e-4,
+        "optimizer_betas": (0.9, 0.95),
+        "optimizer_eps": 1e-8,
+        "optimizer_weight_decay": 1e-10,
+        "optimizer_grad_clip_norm": 10.0,
+        "scheduler_name": None,
+        "scheduler_warmup_steps": 500,
+        "use_ema": False,
+        "ema_power": 2 / 3,
+        "ema_max_decay": 0.9999,
     },
     H3DPConfig: {
-        "optimizer_lr": 1e-4, "optimizer_betas": (0.95, 0.999), "optimizer_eps": 1e-8,
-        "optimizer_weight_decay": 1e-6, "optimizer_grad_clip_norm": 10.0, "scheduler_name": "cosine",
-        "scheduler_warmup_steps": 500, "use_ema": True, "ema_power": 0.75, "ema_max_decay": 0.9999,
+        "optimizer_lr": 1e-4,
+        "optimizer_betas": (0.95, 0.999),
+        "optimizer_eps": 1e-8,
+        "optimizer_weight_decay": 1e-6,
+        "optimizer_grad_clip_norm": 10.0,
+        "scheduler_name": "cosine",
+        "scheduler_warmup_steps": 500,
+        "use_ema": True,
+        "ema_power": 0.75,
+        "ema_max_decay": 0.9999,
     },
 }
 # Fields only one policy has: they stay in its own config.
@@ -59,9 +80,16 @@ def annotated_in_class_body(cls) -> set[str]:
 
 def test_the_shared_fields_are_declared_once():
     assert SHARED_FIELDS == (
-        "optimizer_lr", "optimizer_betas", "optimizer_eps", "optimizer_weight_decay",
-        "optimizer_grad_clip_norm", "scheduler_name", "scheduler_warmup_steps",
-        "use_ema", "ema_power", "ema_max_decay",
+        "optimizer_lr",
+        "optimizer_betas",
+        "optimizer_eps",
+        "optimizer_weight_decay",
+        "optimizer_grad_clip_norm",
+        "scheduler_name",
+        "scheduler_warmup_steps",
+        "use_ema",
+        "ema_power",
+        "ema_max_decay",
     )
     shared_types = typing.get_type_hints(SharedPolicyPresets)
     for cls in CONFIGS:
@@ -72,7 +100,7 @@ def test_the_shared_fields_are_declared_once():
         # in the declaration's order, right after PreTrainedConfig's fields (config.json keeps one layout)
         names = [f.name for f in dataclasses.fields(cls)]
         start = names.index("optimizer_lr")
-        assert tuple(names[start:start + len(SHARED_FIELDS)]) == SHARED_FIELDS
+        assert tuple(names[start : start + len(SHARED_FIELDS)]) == SHARED_FIELDS
         assert set(names[:start]) == {f.name for f in dataclasses.fields(PreTrainedConfig)}
     assert typing.get_type_hints(SharedPolicyPresets)["scheduler_name"] == str | None
 
@@ -87,15 +115,25 @@ def test_each_policy_keeps_its_defaults(config_cls):
     adamw = cfg.get_optimizer_preset()
     before = DEFAULTS_BEFORE[config_cls]
     assert (adamw.lr, adamw.betas, adamw.eps, adamw.weight_decay, adamw.grad_clip_norm) == (
-        before["optimizer_lr"], before["optimizer_betas"], before["optimizer_eps"],
-        before["optimizer_weight_decay"], before["optimizer_grad_clip_norm"],
+        before["optimizer_lr"],
+        before["optimizer_betas"],
+        before["optimizer_eps"],
+        before["optimizer_weight_decay"],
+        before["optimizer_grad_clip_norm"],
     )
 
 
 @pytest.mark.parametrize("config_cls", CONFIGS, ids=lambda c: c.__name__)
 def test_shared_fields_parse_from_flags_and_round_trip_through_config_json(config_cls, tmp_path):
-    flags = ["--optimizer_lr=0.0003", "--optimizer_betas=[0.8,0.9]", "--optimizer_weight_decay=0.01",
-             "--scheduler_name=linear", "--scheduler_warmup_steps=7", "--use_ema=false", "--ema_power=0.5"]
+    flags = [
+        "--optimizer_lr=0.0003",
+        "--optimizer_betas=[0.8,0.9]",
+        "--optimizer_weight_decay=0.01",
+        "--scheduler_name=linear",
+        "--scheduler_warmup_steps=7",
+        "--use_ema=false",
+        "--ema_power=0.5",
+    ]
     cfg = draccus.parse(config_cls, args=flags)
     assert (cfg.optimizer_lr, tuple(cfg.optimizer_betas)) == (3e-4, (0.8, 0.9))
     assert cfg.optimizer_weight_decay == 1e-2
@@ -106,10 +144,16 @@ def test_shared_fields_parse_from_flags_and_round_trip_through_config_json(confi
     cfg._save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "config.json").read_text())
     assert {n: saved[n] for n in SHARED_FIELDS} == {
-        "optimizer_lr": 3e-4, "optimizer_betas": [0.8, 0.9], "optimizer_eps": 1e-8,
-        "optimizer_weight_decay": 0.01, "optimizer_grad_clip_norm": 10.0, "scheduler_name": "linear",
+        "optimizer_lr": 3e-4,
+        "optimizer_betas": [0.8, 0.9],
+        "optimizer_eps": 1e-8,
+        "optimizer_weight_decay": 0.01,
+        "optimizer_grad_clip_norm": 10.0,
+        "scheduler_name": "linear",
         "scheduler_warmup_steps": 7,
-        "use_ema": False, "ema_power": 0.5, "ema_max_decay": 0.9999,
+        "use_ema": False,
+        "ema_power": 0.5,
+        "ema_max_decay": 0.9999,
     }
     back = PreTrainedConfig.from_pretrained(tmp_path)
     assert type(back) is config_cls
@@ -122,8 +166,11 @@ def test_shared_fields_parse_from_flags_and_round_trip_through_config_json(confi
 
 @pytest.mark.parametrize("config_cls", CONFIGS, ids=lambda c: c.__name__)
 def test_bad_ema_settings_fail_at_config_time(config_cls):
-    with pytest.raises(ValueError, match=r"^ema_power must be > 0 and ema_max_decay in \[0, 1\); "
-                                         r"got ema_power=0, ema_max_decay=0.9999$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^ema_power must be > 0 and ema_max_decay in \[0, 1\); "
+        r"got ema_power=0, ema_max_decay=0.9999$",
+    ):
         config_cls(ema_power=0)
     with pytest.raises(ValueError, match=r"ema_max_decay in \[0, 1\); got ema_power=.*, ema_max_decay=1.0"):
         config_cls(ema_max_decay=1.0)
@@ -145,19 +192,27 @@ def test_policy_defaults_changes_only_the_defaults_and_rejects_misuse():
     assert [f.name for f in dataclasses.fields(Probe)] == [*SHARED_FIELDS, "width"]
     assert SharedPolicyPresets.optimizer_lr == 1e-4 and SharedPolicyPresets.scheduler_name == "cosine"
 
-    with pytest.raises(TypeError, match=r"policy_defaults: \['optimizer_momentum'\] are not shared fields; "
-                                        r"the shared fields are \['optimizer_lr', "):
+    with pytest.raises(
+        TypeError,
+        match=r"policy_defaults: \['optimizer_momentum'\] are not shared fields; "
+        r"the shared fields are \['optimizer_lr', ",
+    ):
         policy_defaults(optimizer_momentum=0.9)
     with pytest.raises(TypeError, match=r"Twice declares the shared field\(s\) \['optimizer_lr'\] itself"):
+
         @policy_defaults(optimizer_lr=5e-4)
         class Twice(SharedPolicyPresets):
             optimizer_lr: float = 2e-4
+
     with pytest.raises(TypeError, match="Late: @policy_defaults.* must come below @dataclass"):
+
         @policy_defaults(optimizer_lr=5e-4)
         @dataclasses.dataclass
         class Late(SharedPolicyPresets):
             pass
+
     with pytest.raises(TypeError, match="Stranger: @policy_defaults.* needs a subclass of SharedPolicyPre"):
+
         @policy_defaults(optimizer_lr=5e-4)
         class Stranger:
             pass

@@ -39,8 +39,13 @@ DISCOVER = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def discovered(tmp_path_factory) -> dict:
     """What a fresh interpreter finds, run outside the checkout (the installed package, as a user has it)."""
-    proc = subprocess.run([sys.executable, "-c", DISCOVER], capture_output=True, text=True, timeout=300,
-                          cwd=tmp_path_factory.mktemp("discovery"))
+    proc = subprocess.run(
+        [sys.executable, "-c", DISCOVER],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path_factory.mktemp("discovery"),
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -48,7 +53,9 @@ def discovered(tmp_path_factory) -> dict:
 def test_lerobots_plugin_discovery_registers_exactly_our_types_in_a_fresh_process(discovered):
     found = discovered
     assert found["imported_before"] is False  # the registration below is the plugin discovery's doing
-    assert set(found["policies"]) == OUR_POLICY_TYPES, f"policy types: expected {OUR_POLICY_TYPES}, found {found}"
+    assert set(found["policies"]) == OUR_POLICY_TYPES, (
+        f"policy types: expected {OUR_POLICY_TYPES}, found {found}"
+    )
     assert set(found["envs"]) == OUR_ENV_TYPES, f"env types: expected {OUR_ENV_TYPES}, found {found}"
 
 

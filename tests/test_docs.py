@@ -18,8 +18,10 @@ LINK = re.compile(r"!?\[[^\]\n]*\]\(([^)\s]+)\)")
 HEADING = re.compile(r"^#{1,6}[ \t]+(.+?)[ \t]*#*[ \t]*$", re.M)
 # A path into the repository: a top-level folder, then anything a file name holds. Followed by `<`, `*` or
 # `{` it is a pattern (`docs/results/<protocol>__...`), and only its folder must exist.
-REPO_PATH = re.compile(r"(?<![\w./<>-])((?:configs|docs|examples|tests|lerobot_flowpolicies|lerobot_policy_flowpolicies"
-                       r"|\.ci)/[\w./-]*)(::\w+)?(.?)")
+REPO_PATH = re.compile(
+    r"(?<![\w./<>-])((?:configs|docs|examples|tests|lerobot_flowpolicies|lerobot_policy_flowpolicies"
+    r"|\.ci)/[\w./-]*)(::\w+)?(.?)"
+)
 # `T = tests/production/test_bad_input.py` lets a page write `T::test_name`.
 ALIAS = re.compile(r"`(\w+) = (tests/[\w./-]+\.py)`")
 # What points outside the repository: the workspace's private notes and tools, or the absolute paths of
@@ -53,9 +55,21 @@ def rel(page: Path) -> str:
 
 def test_the_pages_exist():
     names = {rel(p) for p in PAGES}
-    for page in ("README.md", "docs/index.md", "docs/usage.md", "docs/production.md", "docs/real-robot.md",
-                 "docs/errors.md", "docs/benchmark.md", "docs/results/README.md", "docs/notes.md", "docs/design.md",
-                 "docs/policies/3dfdp.md", "docs/policies/3dfa.md", "docs/policies/h3dp.md"):
+    for page in (
+        "README.md",
+        "docs/index.md",
+        "docs/usage.md",
+        "docs/production.md",
+        "docs/real-robot.md",
+        "docs/errors.md",
+        "docs/benchmark.md",
+        "docs/results/README.md",
+        "docs/notes.md",
+        "docs/design.md",
+        "docs/policies/3dfdp.md",
+        "docs/policies/3dfa.md",
+        "docs/policies/h3dp.md",
+    ):
         assert page in names, f"{page} is missing; pages found: {sorted(names)}"
 
 
@@ -98,8 +112,13 @@ def test_file_references_resolve(page):
 
 def project_files() -> list[Path]:
     try:
-        out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
-                             capture_output=True, text=True, check=True).stdout.split()
+        out = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
         files = [REPO / f for f in out]
     except (OSError, subprocess.CalledProcessError):  # not a git checkout: walk it
         skip = {".git", ".venv", "outputs", "build", "dist"}
@@ -125,12 +144,19 @@ def test_no_project_file_points_outside_the_repository():
 def test_the_checks_catch_what_they_are_for(tmp_path):
     """The patterns above find a dead link target, a missing heading and an outside reference."""
     page = tmp_path / "p.md"
-    page.write_text("# Top\n## A `b` c (d)\n[x](#a-b-c-d) [y](#top) ![z](missing.png)\n```\n[q](not-a-link)\n```\n")
+    page.write_text(
+        "# Top\n## A `b` c (d)\n[x](#a-b-c-d) [y](#top) ![z](missing.png)\n```\n[q](not-a-link)\n```\n"
+    )
     assert anchors(page) == {"top", "a-b-c-d"}
     assert LINK.findall(prose(page.read_text())) == ["#a-b-c-d", "#top", "missing.png"]
-    assert github_slug("Which entry points load plugins (lerobot 0.6.1)", {}) == "which-entry-points-load-plugins-lerobot-061"
-    assert [m[0] for m in REPO_PATH.findall("see `configs/policies/x.json`, docs/results/<p>.json.")] == \
-        ["configs/policies/x.json", "docs/results/"]
+    assert (
+        github_slug("Which entry points load plugins (lerobot 0.6.1)", {})
+        == "which-entry-points-load-plugins-lerobot-061"
+    )
+    assert [m[0] for m in REPO_PATH.findall("see `configs/policies/x.json`, docs/results/<p>.json.")] == [
+        "configs/policies/x.json",
+        "docs/results/",
+    ]
     for bad in ("see ../sha" + "red/docs", "METHODS" + ".md", "SIM" + "_NOTES"):
         assert OUTSIDE.search(bad), bad
     assert ABSOLUTE.search("/wo" + "rk/main/README.md")

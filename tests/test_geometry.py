@@ -29,7 +29,8 @@ def test_project_then_unproject_round_trip():
     angle = 0.3
     ext = torch.eye(4)
     ext[:3, :3] = torch.tensor(
-        [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]], dtype=torch.float32
+        [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]],
+        dtype=torch.float32,
     )
     ext[:3, 3] = torch.tensor([0.2, -0.1, 0.5])
     cam_pts = torch.rand(50, 3) * torch.tensor([0.4, 0.4, 1.0]) + torch.tensor([-0.2, -0.2, 0.5])
@@ -169,7 +170,9 @@ def test_random_sampling_more_samples_than_points_and_no_valid_point():
     idx, mask = g.random_sampling(pts, 6, generator=torch.Generator().manual_seed(0))
     assert sorted(idx[0, :4].tolist()) == [0, 1, 2, 3] and (idx[0, 4:] == idx[0, 0]).all()
     assert mask.tolist() == [[True] * 4 + [False] * 2]
-    idx, mask = g.random_sampling(pts, 3, torch.zeros(1, 4, dtype=torch.bool), generator=torch.Generator().manual_seed(0))
+    idx, mask = g.random_sampling(
+        pts, 3, torch.zeros(1, 4, dtype=torch.bool), generator=torch.Generator().manual_seed(0)
+    )
     assert not mask.any() and (idx == idx[0, 0]).all()
 
 
@@ -189,12 +192,18 @@ def test_random_sampling_is_uniform_over_the_valid_points():
 
 def test_voxel_select_keeps_the_first_valid_point_per_voxel():
     # voxel 0.1: A = [0, 0.1)^3, B = [0.5, 0.6)^3, C = [-0.1, 0)^3 (floor(-0.05 / 0.1) = -1)
-    pts = torch.tensor([[[0.01, 0.01, 0.01],   # A, invalid: does not claim the voxel
-                         [0.02, 0.02, 0.02],   # A, kept
-                         [0.03, 0.09, 0.05],   # A, dropped
-                         [0.55, 0.55, 0.55],   # B, kept
-                         [-0.05, 0.05, 0.05],  # C in x: its own voxel, kept
-                         [0.51, 0.59, 0.52]]])  # B, dropped
+    pts = torch.tensor(
+        [
+            [
+                [0.01, 0.01, 0.01],  # A, invalid: does not claim the voxel
+                [0.02, 0.02, 0.02],  # A, kept
+                [0.03, 0.09, 0.05],  # A, dropped
+                [0.55, 0.55, 0.55],  # B, kept
+                [-0.05, 0.05, 0.05],  # C in x: its own voxel, kept
+                [0.51, 0.59, 0.52],
+            ]
+        ]
+    )  # B, dropped
     pts = torch.cat([pts, pts])
     valid = torch.tensor([[False, True, True, True, True, True], [False] * 6])
     out, keep = g._voxel_select(pts, valid, 0.1)
@@ -215,9 +224,20 @@ def test_build_point_cloud_voxel_size_then_sampling():
     torch.testing.assert_close(pc[0, 0], torch.tensor([4.5, 4.5, 6.0]))  # pixel (0, 0), the first one
     _, mask = g.build_point_cloud(torch.ones(1, 2, 2), k[None], ext[None], 4, voxel_size=0.5)
     assert mask.all()  # 0.5 m voxels: one point each
-    pc, mask = g.build_point_cloud(torch.ones(1, 2, 2), k[None], torch.eye(4)[None], 4, sampling="random",
-                                   generator=torch.Generator().manual_seed(0))
-    assert mask.all() and sorted(pc[0, :, :2].tolist()) == [[-0.5, -0.5], [-0.5, 0.5], [0.5, -0.5], [0.5, 0.5]]
+    pc, mask = g.build_point_cloud(
+        torch.ones(1, 2, 2),
+        k[None],
+        torch.eye(4)[None],
+        4,
+        sampling="random",
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert mask.all() and sorted(pc[0, :, :2].tolist()) == [
+        [-0.5, -0.5],
+        [-0.5, 0.5],
+        [0.5, -0.5],
+        [0.5, 0.5],
+    ]
     with pytest.raises(ValueError, match="sampling must be 'fps' or 'random', got 'grid'"):
         g.build_point_cloud(torch.ones(1, 2, 2), k[None], torch.eye(4)[None], 4, sampling="grid")
 
@@ -251,6 +271,7 @@ def test_cuda_fps_matches_cpu():
     idx, mask = g.farthest_point_sampling(pts.cuda(), 64, valid.cuda())
     assert idx.device.type == "cuda"
     assert torch.equal(idx.cpu(), cpu_idx) and torch.equal(mask.cpu(), cpu_mask)
-    pc, pc_mask = g.build_point_cloud(torch.rand(2, 16, 16).cuda() + 0.5, K.cuda().expand(2, 3, 3),
-                                      torch.eye(4).cuda().expand(2, 4, 4), 32)
+    pc, pc_mask = g.build_point_cloud(
+        torch.rand(2, 16, 16).cuda() + 0.5, K.cuda().expand(2, 3, 3), torch.eye(4).cuda().expand(2, 4, 4), 32
+    )
     assert pc.device.type == "cuda" and pc.shape == (2, 32, 3) and pc_mask.all()

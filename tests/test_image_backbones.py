@@ -21,4 +21,6 @@ def test_backbone_nhwc_path_matches_the_default_layout():
     assert not feats[0].is_contiguous(memory_format=torch.channels_last)
     assert out.shape == (2, 16, 4, 6)
     torch.testing.assert_close(out, reference, rtol=1e-4, atol=1e-5)
-    assert all(p.is_contiguous() for p in net.state_dict().values())  # safetensors saves contiguous tensors only
+    assert all(
+        p.is_contiguous() for p in net.state_dict().values()
+    )  # safetensors saves contiguous tensors only

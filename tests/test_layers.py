@@ -84,6 +84,7 @@ def _is_dynamic_import(func: ast.expr) -> bool:
 
 def _runtime_nodes(tree: ast.Module):
     """(node, eager) for every node: eager when it runs at import, outside functions and TYPE_CHECKING."""
+
     def walk(node, eager):
         yield node, eager
         for child in ast.iter_child_nodes(node):
@@ -135,8 +136,10 @@ def imports_of(module: str, source: str, is_package: bool, known: set[str]) -> t
         lines.setdefault(name, []).append(line)
         if eager:
             eager_lines.setdefault(name, []).append(line)
-    edges = [Edge(module, name, min(ls), min(eager_lines[name]) if name in eager_lines else None)
-             for name, ls in sorted(lines.items())]
+    edges = [
+        Edge(module, name, min(ls), min(eager_lines[name]) if name in eager_lines else None)
+        for name, ls in sorted(lines.items())
+    ]
     return edges, unresolved
 
 
@@ -174,15 +177,19 @@ def floor_violations(edges: list[Edge]) -> list[str]:
         src, dst = part_of(e.source), part_of(e.target)
         for part, module in ((src, e.source), (dst, e.target)):
             if part not in FLOOR:
-                out.append(f"{module}: part {part!r} is on no floor; add it to FLOORS in "
-                           "tests/test_layers.py and to the layer table of docs/design.md")
+                out.append(
+                    f"{module}: part {part!r} is on no floor; add it to FLOORS in "
+                    "tests/test_layers.py and to the layer table of docs/design.md"
+                )
         if src == dst or src not in FLOOR or dst not in FLOOR:
             continue
         if FLOOR[dst] > FLOOR[src]:
             out.append(f"{e}: {src} (floor {FLOOR[src]}) imports {dst}, a higher floor ({FLOOR[dst]})")
         elif FLOOR[dst] == FLOOR[src]:
-            out.append(f"{e}: {src} imports {dst}, its neighbour on floor {FLOOR[src]} (parts of one floor "
-                       "are independent)")
+            out.append(
+                f"{e}: {src} imports {dst}, its neighbour on floor {FLOOR[src]} (parts of one floor "
+                "are independent)"
+            )
     return out
 
 
@@ -266,8 +273,11 @@ def _module_name(path: Path) -> tuple[str, bool]:
 
 
 def package_sources() -> dict[str, tuple[str, bool]]:
-    files = [REPO / "_flowpolicies_startup.py", *sorted((REPO / "lerobot_policy_flowpolicies").rglob("*.py")),
-             *sorted((REPO / ROOT).rglob("*.py"))]
+    files = [
+        REPO / "_flowpolicies_startup.py",
+        *sorted((REPO / "lerobot_policy_flowpolicies").rglob("*.py")),
+        *sorted((REPO / ROOT).rglob("*.py")),
+    ]
     sources = {}
     for path in files:
         if "__pycache__" in path.parts:
@@ -322,8 +332,12 @@ def test_design_doc_gives_every_folder_the_tests_floor():
         if len(cells) == 4 and cells[0].isdigit():
             for folder in (c.strip("`") for c in cells[1].split(", ")):
                 table[folder] = int(cells[0])
-    expected = {f"{ROOT}/{part}/": FLOOR[part] for parts in FLOORS for part in parts
-                if (REPO / ROOT / part / "__init__.py").is_file()}
+    expected = {
+        f"{ROOT}/{part}/": FLOOR[part]
+        for parts in FLOORS
+        for part in parts
+        if (REPO / ROOT / part / "__init__.py").is_file()
+    }
     assert {k: table.get(k) for k in expected} == expected, f"docs/design.md's layer table: {table}"
 
 
@@ -342,11 +356,13 @@ def _planted(**modules: str) -> dict[str, tuple[str, bool]]:
 
 
 def test_checker_reports_an_upward_lazy_import_and_the_circle_it_closes():
-    found = check(_planted(
-        spatial__a="from lerobot_flowpolicies.nn import b\n",
-        nn__b="import numpy\n\n\ndef f():\n    import lerobot_flowpolicies.spatial.a  # lazy\n",
-        nn__init="",
-    ))
+    found = check(
+        _planted(
+            spatial__a="from lerobot_flowpolicies.nn import b\n",
+            nn__b="import numpy\n\n\ndef f():\n    import lerobot_flowpolicies.spatial.a  # lazy\n",
+            nn__init="",
+        )
+    )
     a, b = f"{ROOT}.spatial.a", f"{ROOT}.nn.b"
     assert found["upward or sideways imports"] == [
         f"{a} -> {b} (line 1): spatial (floor 0) imports nn, a higher floor (1)"
@@ -359,28 +375,35 @@ def test_checker_reports_an_upward_lazy_import_and_the_circle_it_closes():
 
 
 def test_checker_reports_a_circle_of_module_level_imports_not_one_closed_by_a_lazy_import():
-    found = check(_planted(
-        envs__p="from lerobot_flowpolicies.envs.q import Q\n\nP = 1\n",
-        envs__q="from typing import TYPE_CHECKING\n\nfrom lerobot_flowpolicies.envs import p\n\nQ = 2\n",
-        envs__init="",
-        envs__config="def make():\n    from lerobot_flowpolicies.envs.r import R\n",  # a light config
-        envs__r="from lerobot_flowpolicies.envs.config import make\n\nR = make\n",
-    ))
+    found = check(
+        _planted(
+            envs__p="from lerobot_flowpolicies.envs.q import Q\n\nP = 1\n",
+            envs__q="from typing import TYPE_CHECKING\n\nfrom lerobot_flowpolicies.envs import p\n\nQ = 2\n",
+            envs__init="",
+            envs__config="def make():\n    from lerobot_flowpolicies.envs.r import R\n",  # a light config
+            envs__r="from lerobot_flowpolicies.envs.config import make\n\nR = make\n",
+        )
+    )
     p, q = f"{ROOT}.envs.p", f"{ROOT}.envs.q"
     assert found["circles of module-level imports"] == [
         f"circle {p} -> {q} -> {p}: {p} -> {q} (line 1); {q} -> {p} (line 3)"
     ]
-    assert not any(found[k] for k in ("upward or sideways imports", "circles between parts",
-                                      "unresolved imports"))
+    assert not any(
+        found[k] for k in ("upward or sideways imports", "circles between parts", "unresolved imports")
+    )
 
 
 def test_checker_reports_policies_importing_each_other_and_neighbours_on_a_floor():
-    found = check(_planted(
-        policies__x__m="from ..y import n\n",  # relative, up to policies/ and into y/
-        policies__x__init="", policies__y__init="", policies__init="",
-        policies__y__n="from lerobot_flowpolicies.envs.e import OBS  # a neighbour on floor 2\n",
-        envs__e="OBS = 'observation.x'\n",
-    ))
+    found = check(
+        _planted(
+            policies__x__m="from ..y import n\n",  # relative, up to policies/ and into y/
+            policies__x__init="",
+            policies__y__init="",
+            policies__init="",
+            policies__y__n="from lerobot_flowpolicies.envs.e import OBS  # a neighbour on floor 2\n",
+            envs__e="OBS = 'observation.x'\n",
+        )
+    )
     m, n, e = f"{ROOT}.policies.x.m", f"{ROOT}.policies.y.n", f"{ROOT}.envs.e"
     assert found["policies importing each other"] == [
         f"{m} -> {n} (line 1): policy 'x' imports policy 'y' (shared code goes down a floor)"
@@ -393,16 +416,20 @@ def test_checker_reports_policies_importing_each_other_and_neighbours_on_a_floor
 
 
 def test_checker_reads_dynamic_imports_and_flags_names_that_are_no_module():
-    found = check(_planted(
-        integration__k=(
-            "import importlib\n\nMODULES = ('lerobot_flowpolicies.data.d',)\n\n\n"
-            "def load():\n    for name in MODULES:\n        importlib.import_module(name)\n"
-            "    from lerobot_flowpolicies.common.keys import X  # moved away\n"
-        ),
-        data__d=("from typing import TYPE_CHECKING\n\n"
-                 "if TYPE_CHECKING:\n    from lerobot_flowpolicies import integration\n"),
-        integration__init="",
-    ))
+    found = check(
+        _planted(
+            integration__k=(
+                "import importlib\n\nMODULES = ('lerobot_flowpolicies.data.d',)\n\n\n"
+                "def load():\n    for name in MODULES:\n        importlib.import_module(name)\n"
+                "    from lerobot_flowpolicies.common.keys import X  # moved away\n"
+            ),
+            data__d=(
+                "from typing import TYPE_CHECKING\n\n"
+                "if TYPE_CHECKING:\n    from lerobot_flowpolicies import integration\n"
+            ),
+            integration__init="",
+        )
+    )
     k, d, integration = f"{ROOT}.integration.k", f"{ROOT}.data.d", f"{ROOT}.integration"
     assert found["upward or sideways imports"] == [
         f"{k} -> {d} (line 3): integration (floor 1) imports data, a higher floor (3)"
@@ -418,8 +445,9 @@ def test_checker_reads_dynamic_imports_and_flags_names_that_are_no_module():
 
 
 def test_checker_keeps_leaf_modules_leaves():
-    found = check({"_flowpolicies_startup": ("import os\nimport lerobot_flowpolicies\n", False),
-                   ROOT: ("", True)})
+    found = check(
+        {"_flowpolicies_startup": ("import os\nimport lerobot_flowpolicies\n", False), ROOT: ("", True)}
+    )
     assert found["leaf modules importing ours"] == ["_flowpolicies_startup -> lerobot_flowpolicies (line 2)"]
     assert found["upward or sideways imports"] == [
         "_flowpolicies_startup -> lerobot_flowpolicies (line 2): startup (floor 0) imports entry, "

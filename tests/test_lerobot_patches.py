@@ -22,7 +22,10 @@ def _same_samples_as_stock_reader(root, repo_id: str = "local/mw_test"):
     indices = [0, 17, len(ds) - 1]
     patched = [ds[i] for i in indices]
     current = reader._query_hf_dataset, reader._load_hf_dataset
-    reader._query_hf_dataset, reader._load_hf_dataset = lerobot_patches._ORIGINAL, lerobot_patches._ORIGINAL_LOAD_HF_DATASET
+    reader._query_hf_dataset, reader._load_hf_dataset = (
+        lerobot_patches._ORIGINAL,
+        lerobot_patches._ORIGINAL_LOAD_HF_DATASET,
+    )
     try:
         fresh = LeRobotDataset(repo_id, root=root, delta_timestamps=deltas)
         stock = [fresh[i] for i in indices]
@@ -47,9 +50,17 @@ def test_patched_reader_returns_identical_samples(metaworld_dataset, tmp_path):
     # without images that the harness trains 3dfdp on.
     view = tmp_path / "view"
     drop = ["observation.images.corner2", "observation.images.corner2_depth", "observation.ee_pose"]
-    run_cli(["lerobot-edit-dataset", "--repo_id=local/mw_test", f"--root={metaworld_dataset}",
-             "--new_repo_id=local/mw_view", f"--new_root={view}", "--operation.type=remove_feature",
-             f"--operation.feature_names={json.dumps(drop)}"])
+    run_cli(
+        [
+            "lerobot-edit-dataset",
+            "--repo_id=local/mw_test",
+            f"--root={metaworld_dataset}",
+            "--new_repo_id=local/mw_view",
+            f"--new_root={view}",
+            "--operation.type=remove_feature",
+            f"--operation.feature_names={json.dumps(drop)}",
+        ]
+    )
     for root in (metaworld_dataset, view):
         ds = _same_samples_as_stock_reader(root)
         # the torch formatter serves the view; the recording's image columns keep LeRobot's transform
@@ -62,8 +73,9 @@ def test_video_datasets_keep_lerobots_transform(metaworld_dataset, tmp_path):
     needs its own format."""
     from tests.production.real_robot_data import build_real_robot_dataset
 
-    root, _, _ = build_real_robot_dataset(metaworld_dataset, tmp_path / "video", repo_id="local/video",
-                                          depth_as_video=True)
+    root, _, _ = build_real_robot_dataset(
+        metaworld_dataset, tmp_path / "video", repo_id="local/video", depth_as_video=True
+    )
     ds = _same_samples_as_stock_reader(root, "local/video")
     assert ds.meta.video_keys and ds.hf_dataset.format["type"] != "torch"
 
@@ -75,14 +87,18 @@ def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset)
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     from lerobot_flowpolicies.integration import lerobot_patches
-    from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import FlowMatchActor3DConfig
+    from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
+        FlowMatchActor3DConfig,
+    )
 
     assert lerobot_patches.install_history_keys_patch()
     assert factory.resolve_delta_timestamps is lerobot_patches._resolve_delta_timestamps_for_history_keys
     meta = LeRobotDataset("local/mw_test", root=metaworld_dataset).meta
     dt = 1 / meta.fps
 
-    deltas = factory.resolve_delta_timestamps(FlowMatchActor3DConfig(n_obs_steps=3, horizon=4, n_action_steps=2), meta)
+    deltas = factory.resolve_delta_timestamps(
+        FlowMatchActor3DConfig(n_obs_steps=3, horizon=4, n_action_steps=2), meta
+    )
     assert set(deltas) == {"observation.ee_pose", "action"}
     assert deltas["observation.ee_pose"] == pytest.approx([-2 * dt, -dt, 0.0])
     assert deltas["action"] == pytest.approx([0.0, dt, 2 * dt, 3 * dt])
@@ -96,4 +112,6 @@ def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset)
     assert tuple(sample["observation.images.corner2_depth"].shape) == (1, height, width)
 
     diffusion = DiffusionConfig(n_obs_steps=2)
-    assert factory.resolve_delta_timestamps(diffusion, meta) == lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(diffusion, meta)
+    assert factory.resolve_delta_timestamps(
+        diffusion, meta
+    ) == lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(diffusion, meta)

@@ -15,9 +15,15 @@ from lerobot_flowpolicies.integration.recording import RECORDING_META, env_confi
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from tests.policies.test_flow_diffusion import small_config
 
-RECORDED = {"env": "metaworld_3d",
-            "env_config": {"task": "door-open-v3", "image_height": 64, "num_points": 512,
-                           "a_field_this_version_dropped": 3}}
+RECORDED = {
+    "env": "metaworld_3d",
+    "env_config": {
+        "task": "door-open-v3",
+        "image_height": 64,
+        "num_points": 512,
+        "a_field_this_version_dropped": 3,
+    },
+}
 
 
 @pytest.fixture(scope="module")
@@ -54,5 +60,8 @@ def test_card_names_the_version_and_the_env_that_recorded_the_dataset(policy, tm
 def test_card_without_a_recording_asks_for_the_env(policy, tmp_path):
     meta = SimpleNamespace(root=tmp_path, total_episodes=1, total_frames=5)  # no recording file
     text = policy._card_section("local/mw", "3dfdp", None, meta)
-    assert _eval_line(text)[2:] == ["--env.type=<metaworld_3d|aloha_3d>", "--env.task=<task>",
-                                    "--eval.n_episodes=10"]
+    assert _eval_line(text)[2:] == [
+        "--env.type=<metaworld_3d|aloha_3d>",
+        "--env.task=<task>",
+        "--eval.n_episodes=10",
+    ]

@@ -29,9 +29,13 @@ def test_dpmsolver_clip_sample_keeps_x0_in_range():
     def off_eps(x, t):
         return 0.95 * x
 
-    unclipped, peak = _sample(make_noise_scheduler("DPMSolver", prediction_type="epsilon", clip_sample=False), off_eps)
+    unclipped, peak = _sample(
+        make_noise_scheduler("DPMSolver", prediction_type="epsilon", clip_sample=False), off_eps
+    )
     assert peak > 10
-    clipped, peak = _sample(make_noise_scheduler("DPMSolver", prediction_type="epsilon", clip_sample=True), off_eps)
+    clipped, peak = _sample(
+        make_noise_scheduler("DPMSolver", prediction_type="epsilon", clip_sample=True), off_eps
+    )
     assert clipped.abs().max() <= 1.0 + 1e-5  # the last step returns x0
     assert peak < 5  # the noisy intermediate samples stay at the scale of the initial N(0, 1) noise
 

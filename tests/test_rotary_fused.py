@@ -4,7 +4,11 @@ fixed inputs (self-attention, a fixed context's keys, the stacks 3dfa uses), and
 import pytest
 import torch
 
-from lerobot_flowpolicies.nn.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D, RotaryTransformer
+from lerobot_flowpolicies.nn.rotary3d import (
+    RotaryMultiheadAttention,
+    RotaryPositionEncoding3D,
+    RotaryTransformer,
+)
 
 D, HEADS = 24, 4
 
@@ -45,7 +49,9 @@ def test_self_attention_fused_equals_unfused_outputs_scores_and_gradients(use_ro
     torch.testing.assert_close(outs[True][1], outs[False][1], rtol=0, atol=1e-6)
     for name in grads[False]:
         torch.testing.assert_close(grads[True][name], grads[False][name], rtol=0, atol=1e-5, msg=name)
-    assert sorted(dict(attn.named_parameters())) == [f"{p}_proj.{w}" for p in ("k", "out", "q", "v") for w in ("bias", "weight")]
+    assert sorted(dict(attn.named_parameters())) == [
+        f"{p}_proj.{w}" for p in ("k", "out", "q", "v") for w in ("bias", "weight")
+    ]
 
 
 def test_context_keys_fused_equal_unfused_and_distinct_key_value_still_work():
@@ -59,9 +65,12 @@ def test_context_keys_fused_equal_unfused_and_distinct_key_value_still_work():
     k1, v1 = attn.project_keys(ctx, ctx, rotary, ctx_code)
     torch.testing.assert_close(k1, k0, rtol=0, atol=1e-6)
     torch.testing.assert_close(v1, v0, rtol=0, atol=1e-6)
-    torch.testing.assert_close(attn(x, ctx, ctx, rotary, x_code, ctx_code, key_padding_mask=pad), out0, rtol=0, atol=1e-6)
-    torch.testing.assert_close(attn(x, (k1, v1), None, rotary, x_code, ctx_code, key_padding_mask=pad), out0,
-                               rtol=0, atol=1e-6)
+    torch.testing.assert_close(
+        attn(x, ctx, ctx, rotary, x_code, ctx_code, key_padding_mask=pad), out0, rtol=0, atol=1e-6
+    )
+    torch.testing.assert_close(
+        attn(x, (k1, v1), None, rotary, x_code, ctx_code, key_padding_mask=pad), out0, rtol=0, atol=1e-6
+    )
     value = torch.randn_like(ctx)  # key is not value: no fusion, the plain projections
     k2, v2 = attn.project_keys(ctx, value, rotary, ctx_code)
     torch.testing.assert_close(v2, attn._heads(attn.v_proj(value)))
@@ -71,7 +80,9 @@ def test_context_keys_fused_equal_unfused_and_distinct_key_value_still_work():
 @pytest.mark.parametrize("is_self", [True, False])
 def test_rotary_stacks_fused_equal_unfused(is_self):
     torch.manual_seed(2)
-    stack = RotaryTransformer(num_layers=3, d_model=D, num_heads=HEADS, dim_ff=32, dropout=0.0, is_self=is_self).eval()
+    stack = RotaryTransformer(
+        num_layers=3, d_model=D, num_heads=HEADS, dim_ff=32, dropout=0.0, is_self=is_self
+    ).eval()
     rotary, x, ctx, x_code, ctx_code, pad = _inputs(2)
     for layer in stack.layers:  # non-zero AdaLN so the conditioning takes part
         for ada in (layer.attn_adaln, layer.ffn_adaln):
@@ -84,11 +95,15 @@ def test_rotary_stacks_fused_equal_unfused(is_self):
             if is_self:
                 seq_pad = torch.zeros(2, 7, dtype=torch.bool)
                 seq_pad[0, -1] = True
-                results[fused] = (stack(x, rotary, x_code, padding_mask=seq_pad, cond=cond),
-                                  stack(x, rotary, x_code, padding_mask=seq_pad, cond=cond, num_outputs=3))
+                results[fused] = (
+                    stack(x, rotary, x_code, padding_mask=seq_pad, cond=cond),
+                    stack(x, rotary, x_code, padding_mask=seq_pad, cond=cond, num_outputs=3),
+                )
             else:
                 kv = stack.precompute_context(ctx, rotary, ctx_code)
-                results[fused] = (stack(x, rotary, x_code, ctx, ctx_code, pad, cond),
-                                  stack(x, rotary, x_code, ctx, ctx_code, pad, cond, context_kv=kv))
+                results[fused] = (
+                    stack(x, rotary, x_code, ctx, ctx_code, pad, cond),
+                    stack(x, rotary, x_code, ctx, ctx_code, pad, cond, context_kv=kv),
+                )
     for new, old in zip(results[True], results[False], strict=True):
         torch.testing.assert_close(new, old, rtol=0, atol=1e-6)

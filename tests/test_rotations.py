@@ -69,17 +69,23 @@ def test_identity_and_quarter_turns_hand_computed():
     assert_close(matrix_to_quaternion(r), torch.tensor([s, -s, 0, 0]))
 
 
-@pytest.mark.parametrize(("axis", "expected"), [
-    ((1, 0, 0), (0, 1, 0, 0)),
-    ((0, 1, 0), (0, 0, 1, 0)),
-    ((0, 0, 1), (0, 0, 0, 1)),
-    ((0, 0, -1), (0, 0, 0, 1)),  # the same rotation as about +z: one quaternion for it
-    ((1, 1, 0), (0, math.sqrt(0.5), math.sqrt(0.5), 0)),
-    ((1, -1, 0), (0, math.sqrt(0.5), -math.sqrt(0.5), 0)),  # 4 x^2 = 4 y^2 = 2 tie: the first (x) is positive
-    # n = (0.6, 0, -0.8): 4 w^2 = 1 + trace = 0, 4 x^2 = 1.44, 4 z^2 = 2.56 -> z is the pivot and comes out
-    # positive: (0, -0.6, 0, 0.8), i.e. -n, the same half turn
-    ((0.6, 0, -0.8), (0, -0.6, 0, 0.8)),
-])
+@pytest.mark.parametrize(
+    ("axis", "expected"),
+    [
+        ((1, 0, 0), (0, 1, 0, 0)),
+        ((0, 1, 0), (0, 0, 1, 0)),
+        ((0, 0, 1), (0, 0, 0, 1)),
+        ((0, 0, -1), (0, 0, 0, 1)),  # the same rotation as about +z: one quaternion for it
+        ((1, 1, 0), (0, math.sqrt(0.5), math.sqrt(0.5), 0)),
+        (
+            (1, -1, 0),
+            (0, math.sqrt(0.5), -math.sqrt(0.5), 0),
+        ),  # 4 x^2 = 4 y^2 = 2 tie: the first (x) is positive
+        # n = (0.6, 0, -0.8): 4 w^2 = 1 + trace = 0, 4 x^2 = 1.44, 4 z^2 = 2.56 -> z is the pivot and comes out
+        # positive: (0, -0.6, 0, 0.8), i.e. -n, the same half turn
+        ((0.6, 0, -0.8), (0, -0.6, 0, 0.8)),
+    ],
+)
 def test_half_turns_give_w_zero_with_the_pivot_component_positive(axis, expected):
     """At 180 degrees w = 0 and q, -q are both w >= 0: the function's rule is that the largest component
     (the first of equal ones) is positive."""
@@ -181,11 +187,14 @@ def test_conjugate_is_the_inverse_rotation():
     assert_allclose(quaternion_rotate(quaternion_conjugate(q), quaternion_rotate(q, v)), v, atol=1e-15)
 
 
-@pytest.mark.parametrize(("axis", "v", "expected"), [
-    ((0, 0, 1), (1.0, 0, 0), (0, 1, 0)),  # 90 about z: x -> y
-    ((0, 1, 0), (1.0, 0, 0), (0, 0, -1)),  # 90 about y: x -> -z
-    ((1, 0, 0), (0.0, 1, 0), (0, 0, 1)),  # 90 about x: y -> z
-])
+@pytest.mark.parametrize(
+    ("axis", "v", "expected"),
+    [
+        ((0, 0, 1), (1.0, 0, 0), (0, 1, 0)),  # 90 about z: x -> y
+        ((0, 1, 0), (1.0, 0, 0), (0, 0, -1)),  # 90 about y: x -> -z
+        ((1, 0, 0), (0.0, 1, 0), (0, 0, 1)),  # 90 about x: y -> z
+    ],
+)
 def test_quarter_turns_of_unit_vectors(axis, v, expected):
     assert_allclose(quaternion_rotate(quaternion_from_axis_angle(axis, 90), v), expected, atol=1e-15)
 
@@ -307,10 +316,18 @@ def test_rotation_6d_round_trip():
 
 
 # -- the ALOHA experts -------------------------------------------------------------------------------
-@pytest.mark.parametrize(("arm", "offset", "degrees"), [
-    (0, (1.0, 0.0), 0.0), (0, (1.0, 1.0), 45.0), (0, (0.0, 1.0), 90.0), (0, (1.0, -1.0), -45.0),
-    (1, (-1.0, 0.0), 0.0), (1, (-1.0, -1.0), 45.0), (1, (-1.0, 1.0), -45.0),
-])
+@pytest.mark.parametrize(
+    ("arm", "offset", "degrees"),
+    [
+        (0, (1.0, 0.0), 0.0),
+        (0, (1.0, 1.0), 45.0),
+        (0, (0.0, 1.0), 90.0),
+        (0, (1.0, -1.0), -45.0),
+        (1, (-1.0, 0.0), 0.0),
+        (1, (-1.0, -1.0), 45.0),
+        (1, (-1.0, 1.0), -45.0),
+    ],
+)
 def test_yaw_towards_turns_the_arms_forward_direction_onto_the_target(arm, offset, degrees):
     target = np.array([*(ex.ARM_BASE_XY[arm] + np.array(offset)), 0.3])
     q = ex.yaw_towards(arm, target)

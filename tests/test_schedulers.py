@@ -15,11 +15,13 @@ T = 100
 def cosine_alphas_cumprod(steps: int = T) -> torch.Tensor:
     """squaredcos_cap_v2 (Nichol & Dhariwal): beta_i = min(1 - abar((i+1)/T) / abar(i/T), 0.999),
     abar(s) = cos((s + 0.008) / 1.008 * pi / 2)^2."""
+
     def abar(s):
         return math.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2
 
-    betas = torch.tensor([min(1 - abar((i + 1) / steps) / abar(i / steps), 0.999) for i in range(steps)],
-                         dtype=torch.float64)
+    betas = torch.tensor(
+        [min(1 - abar((i + 1) / steps) / abar(i / steps), 0.999) for i in range(steps)], dtype=torch.float64
+    )
     return torch.cumprod(1 - betas, 0)
 
 
@@ -33,8 +35,11 @@ def linear_alphas_cumprod(steps: int = T, start: float = 1e-4, end: float = 0.02
     return torch.cumprod(1 - torch.linspace(start, end, steps, dtype=torch.float64), 0)
 
 
-SCHEDULES = {"squaredcos_cap_v2": cosine_alphas_cumprod, "scaled_linear": scaled_linear_alphas_cumprod,
-             "linear": linear_alphas_cumprod}
+SCHEDULES = {
+    "squaredcos_cap_v2": cosine_alphas_cumprod,
+    "scaled_linear": scaled_linear_alphas_cumprod,
+    "linear": linear_alphas_cumprod,
+}
 
 
 def _tensors(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,8 +50,16 @@ def _tensors(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 # -- the factory ------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("name", "cls"), [("DDIM", DDIMScheduler), ("DDPM", DDPMScheduler)])
 def test_factory_builds_the_named_class_with_the_given_values(name, cls):
-    s = make_noise_scheduler(name, num_train_timesteps=50, beta_schedule="linear", prediction_type="epsilon",
-                             clip_sample=False, clip_sample_range=2.5, beta_start=2e-4, beta_end=0.03)
+    s = make_noise_scheduler(
+        name,
+        num_train_timesteps=50,
+        beta_schedule="linear",
+        prediction_type="epsilon",
+        clip_sample=False,
+        clip_sample_range=2.5,
+        beta_start=2e-4,
+        beta_end=0.03,
+    )
     assert type(s) is cls
     c = s.config
     assert (c.num_train_timesteps, c.beta_schedule, c.prediction_type) == (50, "linear", "epsilon")
@@ -54,15 +67,24 @@ def test_factory_builds_the_named_class_with_the_given_values(name, cls):
     assert c.thresholding is False  # DPM-Solver's stand-in for clip_sample is not used here
     if name == "DDIM":  # the last step lands on x0 itself, and the grid starts at 0
         assert c.set_alpha_to_one is True and c.steps_offset == 0
-    torch.testing.assert_close(s.alphas_cumprod.double(), linear_alphas_cumprod(50, 2e-4, 0.03), rtol=1e-5, atol=0)
+    torch.testing.assert_close(
+        s.alphas_cumprod.double(), linear_alphas_cumprod(50, 2e-4, 0.03), rtol=1e-5, atol=0
+    )
 
 
 def test_factory_defaults_and_unknown_name():
     s = make_noise_scheduler("DDIM")
     c = s.config
-    assert (c.num_train_timesteps, c.beta_schedule, c.prediction_type, c.clip_sample, c.clip_sample_range) == (
-        100, "squaredcos_cap_v2", "sample", True, 1.0)
-    with pytest.raises(ValueError, match=r"noise scheduler must be one of \['DDIM', 'DDPM', 'DPMSolver'\], got 'ddim'"):
+    assert (
+        c.num_train_timesteps,
+        c.beta_schedule,
+        c.prediction_type,
+        c.clip_sample,
+        c.clip_sample_range,
+    ) == (100, "squaredcos_cap_v2", "sample", True, 1.0)
+    with pytest.raises(
+        ValueError, match=r"noise scheduler must be one of \['DDIM', 'DDPM', 'DPMSolver'\], got 'ddim'"
+    ):
         make_noise_scheduler("ddim")
 
 
@@ -94,7 +116,9 @@ def test_ddim_step_hand_computed(prediction_type, clip_range):
     x, out = x.double(), out.double()
     for t, t_prev in ((50, 40), (0, None)):
         a_t = abar[t]
-        a_prev = abar[t_prev] if t_prev is not None else torch.tensor(1.0, dtype=torch.float64)  # set_alpha_to_one
+        a_prev = (
+            abar[t_prev] if t_prev is not None else torch.tensor(1.0, dtype=torch.float64)
+        )  # set_alpha_to_one
         if prediction_type == "epsilon":
             x0, eps = (x - (1 - a_t).sqrt() * out) / a_t.sqrt(), out
         else:
@@ -131,8 +155,9 @@ def test_ddpm_step_hand_computed_with_its_posterior_noise():
     assert float(sigma) > 0.05  # the noise term is a real part of the update, not a rounding
     last = s.step(eps, 0, x, generator=torch.Generator().manual_seed(7)).prev_sample
     a0 = abar[0]
-    torch.testing.assert_close(last.double(), ((xd - (1 - a0).sqrt() * epsd) / a0.sqrt()).clamp(-1, 1),
-                               atol=2e-6, rtol=0)
+    torch.testing.assert_close(
+        last.double(), ((xd - (1 - a0).sqrt() * epsd) / a0.sqrt()).clamp(-1, 1), atol=2e-6, rtol=0
+    )
 
 
 def test_add_noise_is_the_forward_marginal():
@@ -151,7 +176,9 @@ def _ddpm_3dfa(**kw):
     from tests.policies.test_flowmatch_actor import action_stats, small_config
 
     torch.manual_seed(0)
-    cfg = small_config(ee_dim=8, action_dim=8, noise_model="ddpm", **kw)  # one arm, ee_quat: xyz + 6D rotation
+    cfg = small_config(
+        ee_dim=8, action_dim=8, noise_model="ddpm", **kw
+    )  # one arm, ee_quat: xyz + 6D rotation
     return FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(8)).model, cfg
 
 
@@ -163,10 +190,12 @@ def test_3dfa_ddpm_pair_is_built_with_the_authors_schedules():
     for s in (pos, rot):
         assert s.config.prediction_type == "epsilon" and s.config.clip_sample is True
         assert s.config.num_train_timesteps == cfg.num_train_timesteps
-    torch.testing.assert_close(pos.alphas_cumprod.double(), scaled_linear_alphas_cumprod(cfg.num_train_timesteps),
-                               rtol=2e-5, atol=0)
-    torch.testing.assert_close(rot.alphas_cumprod.double(), cosine_alphas_cumprod(cfg.num_train_timesteps),
-                               rtol=2e-5, atol=0)
+    torch.testing.assert_close(
+        pos.alphas_cumprod.double(), scaled_linear_alphas_cumprod(cfg.num_train_timesteps), rtol=2e-5, atol=0
+    )
+    torch.testing.assert_close(
+        rot.alphas_cumprod.double(), cosine_alphas_cumprod(cfg.num_train_timesteps), rtol=2e-5, atol=0
+    )
 
 
 def test_3dfa_ddpm_training_noises_each_part_on_its_own_schedule_and_regresses_the_noise(monkeypatch):
@@ -199,8 +228,13 @@ def test_3dfa_ddpm_training_noises_each_part_on_its_own_schedule_and_regresses_t
     view = (-1,) + (1,) * (xp.dim() - 1)
     a_pos = scaled_linear_alphas_cumprod(cfg.num_train_timesteps)[tp].view(view)
     a_rot = cosine_alphas_cumprod(cfg.num_train_timesteps)[tr].view(view)
-    expected = torch.cat([a_pos.sqrt() * xp.double() + (1 - a_pos).sqrt() * np_.double(),
-                          a_rot.sqrt() * xr.double() + (1 - a_rot).sqrt() * nr.double()], -1)
+    expected = torch.cat(
+        [
+            a_pos.sqrt() * xp.double() + (1 - a_pos).sqrt() * np_.double(),
+            a_rot.sqrt() * xr.double() + (1 - a_rot).sqrt() * nr.double(),
+        ],
+        -1,
+    )
     torch.testing.assert_close(noisy.double(), expected, atol=1e-6, rtol=1e-5)
     # epsilon target: the L1 of the prediction against the very noise that was added (no padding here)
     assert info["pos_l1"] == pytest.approx(float((pred[..., :3] - np_).abs().mean()), rel=1e-5)
@@ -237,8 +271,13 @@ def test_3dfa_ddpm_single_step_inference_denoises_each_part_with_its_own_alpha(m
     a_pos = scaled_linear_alphas_cumprod(cfg.num_train_timesteps)[0]
     a_rot = cosine_alphas_cumprod(cfg.num_train_timesteps)[0]
     zd, ed = z.double(), eps.double()
-    expected = torch.cat([((zd[..., :3] - (1 - a_pos).sqrt() * ed[..., :3]) / a_pos.sqrt()).clamp(-1, 1),
-                          ((zd[..., 3:] - (1 - a_rot).sqrt() * ed[..., 3:]) / a_rot.sqrt()).clamp(-1, 1)], -1)
+    expected = torch.cat(
+        [
+            ((zd[..., :3] - (1 - a_pos).sqrt() * ed[..., :3]) / a_pos.sqrt()).clamp(-1, 1),
+            ((zd[..., 3:] - (1 - a_rot).sqrt() * ed[..., 3:]) / a_rot.sqrt()).clamp(-1, 1),
+        ],
+        -1,
+    )
     torch.testing.assert_close(seen["out"].double(), expected, atol=5e-6, rtol=1e-5)
     # the two alphas differ enough that swapping the pair would be seen
     assert abs(float((1 - a_pos).sqrt() - (1 - a_rot).sqrt())) > 1e-3

@@ -11,19 +11,26 @@ from lerobot_flowpolicies.nn.unet1d import ConditionalResidualBlock1d, Condition
 
 def _net(input_dim=3, cond=5, down_dims=(8, 16), seed=0) -> ConditionalUnet1d:
     torch.manual_seed(seed)
-    return ConditionalUnet1d(input_dim, cond, down_dims=down_dims, kernel_size=3, n_groups=4, timestep_embed_dim=8)
+    return ConditionalUnet1d(
+        input_dim, cond, down_dims=down_dims, kernel_size=3, n_groups=4, timestep_embed_dim=8
+    )
 
 
 def _inputs(batch=3, horizon=8, input_dim=3, cond=5, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(batch, horizon, input_dim, generator=g), torch.tensor([0, 17, 99][:batch]),
-            torch.randn(batch, cond, generator=g))
+    return (
+        torch.randn(batch, horizon, input_dim, generator=g),
+        torch.tensor([0, 17, 99][:batch]),
+        torch.randn(batch, cond, generator=g),
+    )
 
 
 def test_timestep_embedding_hand_computed():
     # dim 4: two frequencies exp(-log(10000) * k / (2 - 1)) = 1 and 1e-4; [sin(f t), cos(f t)]
     emb = SinusoidalPosEmb(4)(torch.tensor([0.0, 2.0]))
-    expected = torch.tensor([[0.0, 0.0, 1.0, 1.0], [math.sin(2.0), math.sin(2e-4), math.cos(2.0), math.cos(2e-4)]])
+    expected = torch.tensor(
+        [[0.0, 0.0, 1.0, 1.0], [math.sin(2.0), math.sin(2e-4), math.cos(2.0), math.cos(2e-4)]]
+    )
     torch.testing.assert_close(emb, expected)
 
 
@@ -42,7 +49,9 @@ def test_output_has_the_input_shape_and_horizons_must_divide(down_dims, horizon)
 def test_scalar_timestep_equals_the_same_value_per_sample():
     net = _net()
     x, _, cond = _inputs()
-    torch.testing.assert_close(net(x, torch.tensor(17), cond), net(x, torch.full((3,), 17), cond), rtol=0, atol=0)
+    torch.testing.assert_close(
+        net(x, torch.tensor(17), cond), net(x, torch.full((3,), 17), cond), rtol=0, atol=0
+    )
 
 
 def test_samples_do_not_see_each_other():
@@ -51,7 +60,9 @@ def test_samples_do_not_see_each_other():
     x, t, cond = _inputs()
     together = net(x, t, cond)
     for i in range(3):
-        torch.testing.assert_close(together[i:i + 1], net(x[i:i + 1], t[i:i + 1], cond[i:i + 1]), atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(
+            together[i : i + 1], net(x[i : i + 1], t[i : i + 1], cond[i : i + 1]), atol=1e-6, rtol=1e-5
+        )
 
 
 def test_condition_and_timestep_each_change_the_output():
@@ -62,7 +73,9 @@ def test_condition_and_timestep_each_change_the_output():
     other_cond[1] += 1.0
     moved = net(x, t, other_cond)
     assert (moved[1] - base[1]).abs().max() > 1e-3  # sample 1 follows its condition ...
-    torch.testing.assert_close(moved[[0, 2]], base[[0, 2]], atol=1e-6, rtol=1e-5)  # ... and only sample 1 moves
+    torch.testing.assert_close(
+        moved[[0, 2]], base[[0, 2]], atol=1e-6, rtol=1e-5
+    )  # ... and only sample 1 moves
     other_t = t.clone()
     other_t[2] = 50
     assert (net(x, other_t, cond)[2] - base[2]).abs().max() > 1e-3
@@ -94,7 +107,9 @@ def test_film_scales_and_shifts_the_first_convolutions_output():
     bias = torch.tensor([0.1, 0.2, 0.3, 0.4]).view(1, 4, 1)
     expected = block.conv2(block.conv1(x) * (1 + scale) + bias) + block.residual(x)
     torch.testing.assert_close(out, expected, rtol=0, atol=0)
-    assert isinstance(block.residual, torch.nn.Conv1d)  # 2 -> 4 channels: a 1x1 projection, identity otherwise
+    assert isinstance(
+        block.residual, torch.nn.Conv1d
+    )  # 2 -> 4 channels: a 1x1 projection, identity otherwise
     assert isinstance(ConditionalResidualBlock1d(4, 4, 3, n_groups=2).residual, torch.nn.Identity)
 
 

@@ -10,8 +10,14 @@ from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d
 
 def _unet_and_inputs(seed=0):
     torch.manual_seed(seed)
-    unet = ConditionalUnet1d(input_dim=4, global_cond_dim=10, down_dims=(16, 32, 64), kernel_size=3, n_groups=4,
-                             timestep_embed_dim=8)
+    unet = ConditionalUnet1d(
+        input_dim=4,
+        global_cond_dim=10,
+        down_dims=(16, 32, 64),
+        kernel_size=3,
+        n_groups=4,
+        timestep_embed_dim=8,
+    )
     x, t, cond = torch.randn(3, 8, 4), torch.tensor([0, 5, 99]), torch.randn(3, 10)
     return unet, x, t, cond
 
@@ -32,8 +38,9 @@ def test_fused_film_equals_one_linear_per_block():
     torch.testing.assert_close(fused, plain, rtol=0, atol=1e-6)
     assert len(unet._residual_blocks()) == 12  # 2 per level down (3), 2 mid, 2 per level up (2)
     with torch.inference_mode():
-        torch.testing.assert_close(unet(x, torch.tensor(7), cond), _both(unet, x, torch.tensor(7), cond)[1],
-                                   rtol=0, atol=1e-6)
+        torch.testing.assert_close(
+            unet(x, torch.tensor(7), cond), _both(unet, x, torch.tensor(7), cond)[1], rtol=0, atol=1e-6
+        )
 
 
 def test_fused_film_cache_follows_weight_updates_and_copies():
@@ -56,6 +63,8 @@ def test_training_uses_the_per_block_linears():
     unet, x, t, cond = _unet_and_inputs(2)
     unet.zero_grad()
     unet(x, t, cond).square().sum().backward()  # grad enabled: no fusion, ordinary autograd
-    assert all(block.film[1].weight.grad is not None and block.film[1].weight.grad.abs().sum() > 0
-               for block in unet._residual_blocks())
+    assert all(
+        block.film[1].weight.grad is not None and block.film[1].weight.grad.abs().sum() > 0
+        for block in unet._residual_blocks()
+    )
     assert "_film_cache" not in unet.__dict__

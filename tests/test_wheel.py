@@ -28,7 +28,9 @@ SHIPPED = sorted(p.relative_to(CONFIGS).as_posix() for p in CONFIGS.rglob("*") i
 
 def _run(cmd: list[str], cwd: Path, timeout: float = 600, env: dict | None = None) -> str:
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert proc.returncode == 0, f"{cmd} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    assert proc.returncode == 0, (
+        f"{cmd} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    )
     return proc.stdout
 
 
@@ -36,8 +38,20 @@ def _run(cmd: list[str], cwd: Path, timeout: float = 600, env: dict | None = Non
 def dists(tmp_path_factory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("dist")
     # no isolation: the build backend (setuptools) is the one installed, so nothing is downloaded
-    _run([sys.executable, "-m", "build", "--no-isolation", "--sdist", "--wheel", "--outdir", str(out), str(REPO_ROOT)],
-         cwd=out)
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "build",
+            "--no-isolation",
+            "--sdist",
+            "--wheel",
+            "--outdir",
+            str(out),
+            str(REPO_ROOT),
+        ],
+        cwd=out,
+    )
     (sdist,) = out.glob("*.tar.gz")
     (wheel,) = out.glob("*.whl")
     return {"sdist": sdist, "wheel": wheel}
@@ -51,9 +65,25 @@ def installed(dists, tmp_path_factory) -> Path:
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], cwd=root)
     python = venv / "bin" / "python"
     # --ignore-installed: never look at (let alone uninstall) the editable install the deps' path holds
-    _run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index",
-          "--ignore-installed", "--quiet", str(dists["wheel"])], cwd=root)
-    site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], cwd=root).strip())
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(python),
+            "install",
+            "--no-deps",
+            "--no-index",
+            "--ignore-installed",
+            "--quiet",
+            str(dists["wheel"]),
+        ],
+        cwd=root,
+    )
+    site = Path(
+        _run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], cwd=root).strip()
+    )
     (site / "zz_reuse_dependencies.pth").write_text(sysconfig.get_path("purelib") + "\n")
     return venv
 
@@ -61,15 +91,21 @@ def installed(dists, tmp_path_factory) -> Path:
 def test_sdist_and_wheel_ship_the_presets_and_protocols_unchanged(dists):
     with tarfile.open(dists["sdist"]) as sdist:
         top = sdist.getnames()[0].split("/")[0]
-        in_sdist = {n.removeprefix(f"{top}/configs/") for n in sdist.getnames() if n.startswith(f"{top}/configs/")}
+        in_sdist = {
+            n.removeprefix(f"{top}/configs/") for n in sdist.getnames() if n.startswith(f"{top}/configs/")
+        }
         assert set(SHIPPED) <= in_sdist
-        assert {f"{top}/setup.py", f"{top}/_flowpolicies_startup.py", f"{top}/MANIFEST.in"} <= set(sdist.getnames())
+        assert {f"{top}/setup.py", f"{top}/_flowpolicies_startup.py", f"{top}/MANIFEST.in"} <= set(
+            sdist.getnames()
+        )
     with zipfile.ZipFile(dists["wheel"]) as wheel:
         for rel in SHIPPED:
             assert wheel.read(f"lerobot_flowpolicies/configs/{rel}") == (CONFIGS / rel).read_bytes(), rel
         names = set(wheel.namelist())
         assert {"_flowpolicies_startup.py", "lerobot_policy_flowpolicies.pth"} <= names
-        assert wheel.read("lerobot_policy_flowpolicies.pth").decode().startswith("import _flowpolicies_startup;")
+        assert (
+            wheel.read("lerobot_policy_flowpolicies.pth").decode().startswith("import _flowpolicies_startup;")
+        )
         assert not any(n.startswith(("tests/", "configs/", "docs/")) for n in names)
 
 
@@ -105,12 +141,22 @@ def test_installed_wheel_registers_and_prints_every_presets_flags(installed, tmp
         }))
     """)
     python = installed / "bin" / "python"
-    env = {"PATH": f"{installed / 'bin'}:/usr/bin:/bin", "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "HOME": str(tmp_path)}
-    got = json.loads(_run([str(python), "-c", script, json.dumps(presets), json.dumps(protocols)], cwd=tmp_path,
-                          env=env).strip().splitlines()[-1])
+    env = {
+        "PATH": f"{installed / 'bin'}:/usr/bin:/bin",
+        "HF_HUB_OFFLINE": "1",
+        "MUJOCO_GL": "egl",
+        "HOME": str(tmp_path),
+    }
+    got = json.loads(
+        _run([str(python), "-c", script, json.dumps(presets), json.dumps(protocols)], cwd=tmp_path, env=env)
+        .strip()
+        .splitlines()[-1]
+    )
     site = str(installed)
     assert got["package"].startswith(site) and got["preset_dir"].startswith(site), got["package"]
-    assert {"3dfdp", "3dfa", "h3dp", "act", "diffusion"} <= set(got["policies"]) and "metaworld_3d" in got["envs"]
+    assert {"3dfdp", "3dfa", "h3dp", "act", "diffusion"} <= set(got["policies"]) and "metaworld_3d" in got[
+        "envs"
+    ]
     assert got["config"] == "configs/policies/3dfa_cpu.json"  # rows name the user-visible path
     assert sorted(got["flags"]) == presets
     for name, line in got["flags"].items():

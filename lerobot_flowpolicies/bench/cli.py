@@ -47,7 +47,9 @@ def _parse(cls, args: list[str]):
             rest.append(a)
     if config_path and not Path(config_path).exists():
         # `configs/protocols/x.json` names a shipped protocol from any working directory
-        found = shipped_path(config_path) or (REPO_ROOT / config_path if (REPO_ROOT / config_path).exists() else None)
+        found = shipped_path(config_path) or (
+            REPO_ROOT / config_path if (REPO_ROOT / config_path).exists() else None
+        )
         config_path = str(found) if found else config_path
     with resolved_protocol_file(config_path) as path:
         return draccus.parse(config_class=cls, config_path=path, args=rest)
@@ -68,7 +70,9 @@ def cmd_run(args: list[str]) -> int:
     rows = Bench(cfg).run_all()
     if cfg.report and not cfg.dry_run:
         out = generate(cfg.results_dir, readme=_readme_for(cfg.results_dir))
-        print(f"tables: {out['table']}; plots: {[str(p) for p in out['plots']]}; README sections: {out['readme_sections']}")
+        print(
+            f"tables: {out['table']}; plots: {[str(p) for p in out['plots']]}; README sections: {out['readme_sections']}"
+        )
     return 0 if rows is not None else 1
 
 
@@ -131,8 +135,11 @@ def preset_flags(spec: str, dataset_root: str | None = None) -> list[str]:
     flags += [f"--{k}={cli_value(v)}" for k, v in preset.train_overrides.items()]
     if preset.input_keys:
         if dataset_root is None:
-            print(f"# {preset.label} selects inputs {preset.input_keys} minus {preset.exclude_input_keys}: "
-                  "pass --dataset_root=DIR to print --policy.input_features", file=sys.stderr)
+            print(
+                f"# {preset.label} selects inputs {preset.input_keys} minus {preset.exclude_input_keys}: "
+                "pass --dataset_root=DIR to print --policy.input_features",
+                file=sys.stderr,
+            )
         else:
             info = json.loads((Path(dataset_root) / "meta" / "info.json").read_text())
             feats = select_input_features(info["features"], preset.input_keys, preset.exclude_input_keys)
@@ -168,8 +175,11 @@ def cmd_flags(args: list[str]) -> int:
         return 0
     unsafe = [f for f in flags if _NOT_ONE_WORD.search(f)]
     if unsafe:
-        print(f"{args[0]}: {unsafe} would be split or glob-expanded by an unquoted $(...); use "
-              f"eval \"lerobot-train $(flowpolicies-bench flags {args[0]} --quote=true) ...\"", file=sys.stderr)
+        print(
+            f"{args[0]}: {unsafe} would be split or glob-expanded by an unquoted $(...); use "
+            f'eval "lerobot-train $(flowpolicies-bench flags {args[0]} --quote=true) ..."',
+            file=sys.stderr,
+        )
         return 2
     print(" ".join(flags))
     return 0
@@ -178,7 +188,11 @@ def cmd_flags(args: list[str]) -> int:
 def cmd_machine(args: list[str]) -> int:
     from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions
 
-    print(json.dumps({"machine": machine_info(), "commit": git_commit(), "versions": package_versions()}, indent=2))
+    print(
+        json.dumps(
+            {"machine": machine_info(), "commit": git_commit(), "versions": package_versions()}, indent=2
+        )
+    )
     return 0
 
 

@@ -86,7 +86,7 @@ def matmul_peak_gflops(device: str = "cpu", n: int = 1024, repeats: int = 8, rou
             torch.mm(a, b)
         _sync(device)
         best = min(best, time.perf_counter() - t0)
-    return 2 * n ** 3 * repeats / best / 1e9
+    return 2 * n**3 * repeats / best / 1e9
 
 
 def fraction_of_peak(flops: float | None, seconds: float | None, peak_gflops: float | None) -> float | None:
@@ -109,8 +109,11 @@ def cpu_bf16_support(cpuinfo: str | None = None) -> dict:
     for line in cpuinfo.splitlines():
         if line.startswith("flags"):
             flags.update(line.split(":", 1)[1].split())
-    out = {"cpu_capability": torch.backends.cpu.get_cpu_capability(),
-           "avx512_bf16": "avx512_bf16" in flags, "amx_bf16": "amx_bf16" in flags}
+    out = {
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "avx512_bf16": "avx512_bf16" in flags,
+        "amx_bf16": "amx_bf16" in flags,
+    }
     out["native_bf16"] = out["avx512_bf16"] or out["amx_bf16"]
     return out
 
@@ -129,7 +132,8 @@ def resolve_autocast(mode: str, support: dict | None = None) -> str | None:
         raise RuntimeError(
             f"--autocast=bf16: this CPU reports no native bf16 (avx512_bf16={support['avx512_bf16']}, "
             f"amx_bf16={support['amx_bf16']}, torch capability {support['cpu_capability']}); use --autocast=auto "
-            "to fall back to fp32 there")
+            "to fall back to fp32 there"
+        )
     return None
 
 
@@ -242,8 +246,9 @@ class Prepared:
     autocast: str | None = None  # "bf16": chunks and training run under CPU/CUDA bf16 autocast
 
 
-def prepare_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, batch_sizes: list[int],
-                   cfg: LatencyConfig) -> Prepared:
+def prepare_policy(
+    preset: PolicyPreset, meta, frames: list[dict], device: str, batch_sizes: list[int], cfg: LatencyConfig
+) -> Prepared:
     import torch
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -262,9 +267,19 @@ def prepare_policy(preset: PolicyPreset, meta, frames: list[dict], device: str, 
             processed[b].append(pre(raw))
             _sync(device)
             pre_ms[b].append(1e3 * (time.perf_counter() - t0))
-    return Prepared(preset, pcfg, policy, pre, post, meta, processed, pre_ms, getattr(pcfg, "n_action_steps", None),
-                    sum(p.numel() for p in policy.parameters()),
-                    sum(p.numel() for p in policy.parameters() if p.requires_grad))
+    return Prepared(
+        preset,
+        pcfg,
+        policy,
+        pre,
+        post,
+        meta,
+        processed,
+        pre_ms,
+        getattr(pcfg, "n_action_steps", None),
+        sum(p.numel() for p in policy.parameters()),
+        sum(p.numel() for p in policy.parameters() if p.requires_grad),
+    )
 
 
 def _time_calls(p: Prepared, b: int, start: int, calls: int, device: str, reset: bool) -> float:
@@ -283,7 +298,9 @@ def _time_calls(p: Prepared, b: int, start: int, calls: int, device: str, reset:
     return ms
 
 
-def measure_policies(prepared: list[Prepared], device: str, batch_sizes: list[int], cfg: LatencyConfig) -> list[Measured]:
+def measure_policies(
+    prepared: list[Prepared], device: str, batch_sizes: list[int], cfg: LatencyConfig
+) -> list[Measured]:
     """Time every policy round-robin: iteration i measures each policy once, in a rotating order.
 
     Why: on a shared machine the load drifts over minutes; timing the policies one after another
@@ -297,7 +314,7 @@ def measure_policies(prepared: list[Prepared], device: str, batch_sizes: list[in
         select_ms = {id(p): [] for p in prepared}
         with torch.inference_mode():
             for i in range(cfg.warmup + cfg.iters):
-                order = prepared[i % len(prepared):] + prepared[: i % len(prepared)]
+                order = prepared[i % len(prepared) :] + prepared[: i % len(prepared)]
                 for p in order:
                     ms = _time_calls(p, b, i, 1, device, reset=True)
                     if i >= cfg.warmup:
@@ -310,9 +327,22 @@ def measure_policies(prepared: list[Prepared], device: str, batch_sizes: list[in
                     select_ms[id(p)].append(_time_calls(p, b, r * calls, calls, device, reset=False) / calls)
         for p in prepared:
             p.policy.reset()
-            out.append(Measured(p.preset.label, p.preset, device, b, chunk_ms[id(p)], statistics.fmean(select_ms[id(p)]),
-                                p.preprocess_ms[b][1:] or p.preprocess_ms[b], p.n_action_steps, p.params,
-                                p.trainable_params, None, None))
+            out.append(
+                Measured(
+                    p.preset.label,
+                    p.preset,
+                    device,
+                    b,
+                    chunk_ms[id(p)],
+                    statistics.fmean(select_ms[id(p)]),
+                    p.preprocess_ms[b][1:] or p.preprocess_ms[b],
+                    p.n_action_steps,
+                    p.params,
+                    p.trainable_params,
+                    None,
+                    None,
+                )
+            )
     return out
 
 
@@ -331,16 +361,18 @@ def chunk_flops(p: Prepared, b: int, device: str) -> int:
     return flops
 
 
-def train_throughput(policy, pcfg, pre, meta, device: str, cfg: LatencyConfig,
-                     autocast: str | None = None) -> tuple[float, float]:
+def train_throughput(
+    policy, pcfg, pre, meta, device: str, cfg: LatencyConfig, autocast: str | None = None
+) -> tuple[float, float]:
     """Samples/s of full optimizer steps (dataloading from the recorded dataset included), and the FLOPs
     of one training sample (forward + backward of the warm-up batch / its size)."""
     import torch
     from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
 
     ds = LeRobotDataset(meta.repo_id, root=meta.root, delta_timestamps=resolve_delta_timestamps(pcfg, meta))
-    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0,
-                                         drop_last=False)
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0, drop_last=False
+    )
     optimizer = pcfg.get_optimizer_preset().build(policy.get_optim_params())
     policy.train()
 
@@ -403,14 +435,23 @@ def ensure_latency_dataset(cfg: LatencyConfig):
     """(Bench, Dataset): an existing dataset (features + stats), else a tiny one recorded with flowpolicies-record."""
     from lerobot_flowpolicies.bench.runner import Bench, Dataset
 
-    rc = RunConfig(name="latency", env=cfg.env, tasks=[cfg.task], env_args=cfg.env_args, n_demos=cfg.n_demos,
-                   work_dir=cfg.work_dir, num_threads=cfg.num_threads)
+    rc = RunConfig(
+        name="latency",
+        env=cfg.env,
+        tasks=[cfg.task],
+        env_args=cfg.env_args,
+        n_demos=cfg.n_demos,
+        work_dir=cfg.work_dir,
+        num_threads=cfg.num_threads,
+    )
     bench = Bench(rc)
     if cfg.dataset_root:
         root = Path(cfg.dataset_root)
         if not (root / "meta" / "info.json").exists():
             raise FileNotFoundError(f"--dataset_root={root} is not a LeRobot dataset (no meta/info.json)")
-        return bench, Dataset(root, cfg.dataset_repo_id, json.loads((root / "meta" / "info.json").read_text()), None, None)
+        return bench, Dataset(
+            root, cfg.dataset_repo_id, json.loads((root / "meta" / "info.json").read_text()), None, None
+        )
     return bench, bench.ensure_dataset(cfg.env, cfg.task)
 
 
@@ -435,7 +476,9 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
         view, _ = bench.training_view(ds, preset)
         metas[spec] = LeRobotDatasetMetadata(view.repo_id, root=view.root)
     env_cfg = make_env_config(cfg.env, cfg.task, cfg.env_args)
-    frames = collect_observations(env_cfg, max(cfg.batch_sizes), n_frames=max(4, min(cfg.iters, 8)), seed=cfg.seed)
+    frames = collect_observations(
+        env_cfg, max(cfg.batch_sizes), n_frames=max(4, min(cfg.iters, 8)), seed=cfg.seed
+    )
 
     measured: list[Measured] = []
     peaks: dict[str, float | None] = {}
@@ -491,9 +534,14 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
             "baseline_chunk_ms_median": round(base_med, 3),
             "speedup": round(base_med / med, 4),
             "baselines": {
-                o.label: {"chunk_ms_median": round(statistics.median(o.chunk_ms), 3),
-                          "ratio_to_this": round(statistics.median(o.chunk_ms) / med, 4)}
-                for o in measured if o.device == m.device and o.batch_size == m.batch_size and o.label != m.label
+                o.label: {
+                    "chunk_ms_median": round(statistics.median(o.chunk_ms), 3),
+                    "ratio_to_this": round(statistics.median(o.chunk_ms) / med, 4),
+                }
+                for o in measured
+                if o.device == m.device
+                and o.batch_size == m.batch_size
+                and o.label != m.label
                 and o.preset.spec in cfg.baselines
             },
             "params": m.params,
@@ -503,10 +551,16 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
             "flops_per_chunk": m.flops_per_chunk,
             "train_flops_per_sample": round(m.train_flops_per_sample) if m.train_flops_per_sample else None,
             "matmul_peak_gflop_per_s": round(peaks[m.device], 2) if peaks.get(m.device) else None,
-            "chunk_fraction_of_peak": _round(fraction_of_peak(m.flops_per_chunk, med / 1e3, peaks.get(m.device))),
-            "train_fraction_of_peak": _round(fraction_of_peak(
-                m.train_flops_per_sample, 1 / m.train_samples_per_s if m.train_samples_per_s else None,
-                peaks.get(m.device))),
+            "chunk_fraction_of_peak": _round(
+                fraction_of_peak(m.flops_per_chunk, med / 1e3, peaks.get(m.device))
+            ),
+            "train_fraction_of_peak": _round(
+                fraction_of_peak(
+                    m.train_flops_per_sample,
+                    1 / m.train_samples_per_s if m.train_samples_per_s else None,
+                    peaks.get(m.device),
+                )
+            ),
             "autocast": autocast,
             "cpu_bf16": bf16_support if m.device == "cpu" else None,
             "warmup": cfg.warmup,
@@ -522,13 +576,21 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
             "command": "flowpolicies-bench latency " + " ".join(_cli_of(cfg)),
         }
         suffix = (f"_{safe_name(cfg.label)}" if cfg.label else "") + (f"_{autocast}" if autocast else "")
-        path = Path(cfg.results_dir) / f"latency__{safe_name(m.label)}__{m.device}__b{m.batch_size}{suffix}.json"
+        path = (
+            Path(cfg.results_dir) / f"latency__{safe_name(m.label)}__{m.device}__b{m.batch_size}{suffix}.json"
+        )
         write_result(row, path)
         rows.append(row)
-        print(f"  {m.label:>16} {m.device:>5} b={m.batch_size}: chunk {med:8.1f} ms (p90 {row['chunk_ms_p90']:.1f}), "
-              f"select_action {m.select_ms_mean:6.1f} ms, {m.params / 1e6:.2f}M params, "
-              f"speedup vs {base.label} {row['speedup']:.2f}x"
-              + (f", {row['chunk_fraction_of_peak']:.1%} of peak per chunk" if row["chunk_fraction_of_peak"] else ""))
+        print(
+            f"  {m.label:>16} {m.device:>5} b={m.batch_size}: chunk {med:8.1f} ms (p90 {row['chunk_ms_p90']:.1f}), "
+            f"select_action {m.select_ms_mean:6.1f} ms, {m.params / 1e6:.2f}M params, "
+            f"speedup vs {base.label} {row['speedup']:.2f}x"
+            + (
+                f", {row['chunk_fraction_of_peak']:.1%} of peak per chunk"
+                if row["chunk_fraction_of_peak"]
+                else ""
+            )
+        )
     return rows
 
 
@@ -538,8 +600,21 @@ def _round(x: float | None, digits: int = 5) -> float | None:
 
 def _cli_of(cfg: LatencyConfig) -> list[str]:
     out = []
-    for name in ("policies", "baselines", "reference", "env", "task", "devices", "batch_sizes", "warmup", "iters",
-                 "train_batch_size", "train_iters", "num_threads", "autocast"):
+    for name in (
+        "policies",
+        "baselines",
+        "reference",
+        "env",
+        "task",
+        "devices",
+        "batch_sizes",
+        "warmup",
+        "iters",
+        "train_batch_size",
+        "train_iters",
+        "num_threads",
+        "autocast",
+    ):
         v = getattr(cfg, name)
         out.append(f"--{name}={json.dumps(v) if isinstance(v, list) else v}")
     return out

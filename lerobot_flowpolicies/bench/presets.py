@@ -28,7 +28,16 @@ from lerobot_flowpolicies.bench.machine import REPO_ROOT, repo_relative
 from lerobot_flowpolicies.bench.shipped import configs_root, shipped_path
 
 PRESET_DIR = configs_root() / "policies"
-RESERVED_KEYS = {"policy_type", "type", "variant", "train", "input_keys", "exclude_input_keys", "dataset_keys", "extends"}
+RESERVED_KEYS = {
+    "policy_type",
+    "type",
+    "variant",
+    "train",
+    "input_keys",
+    "exclude_input_keys",
+    "dataset_keys",
+    "extends",
+}
 
 
 @dataclass
@@ -68,8 +77,11 @@ def resolve_preset(spec: str, preset_dir: Path = PRESET_DIR) -> PolicyPreset:
     path = None
     candidate = Path(spec)
     if candidate.suffix == ".json":
-        path = candidate if candidate.is_absolute() or candidate.exists() else (
-            shipped_path(candidate) or REPO_ROOT / candidate)
+        path = (
+            candidate
+            if candidate.is_absolute() or candidate.exists()
+            else (shipped_path(candidate) or REPO_ROOT / candidate)
+        )
         if not path.exists():
             raise FileNotFoundError(f"policy preset file {spec!r} not found (looked at {path})")
     elif (preset_dir / f"{spec}.json").exists():
@@ -90,13 +102,19 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
     policy_type = raw.get("policy_type", raw.get("type")) or Path(path).stem.split("_")[0]
     train = raw.get("train", {}) or {}
     if not isinstance(train, dict):
-        raise ValueError(f"policy preset {path}: 'train' must be an object of lerobot-train overrides, found {train!r}")
+        raise ValueError(
+            f"policy preset {path}: 'train' must be an object of lerobot-train overrides, found {train!r}"
+        )
     input_keys = raw.get("input_keys")
     if input_keys is not None and (not isinstance(input_keys, list) or not input_keys):
-        raise ValueError(f"policy preset {path}: 'input_keys' must be a non-empty list of glob patterns, found {input_keys!r}")
+        raise ValueError(
+            f"policy preset {path}: 'input_keys' must be a non-empty list of glob patterns, found {input_keys!r}"
+        )
     dataset_keys = raw.get("dataset_keys")
     if dataset_keys is not None and (not isinstance(dataset_keys, list) or not dataset_keys):
-        raise ValueError(f"policy preset {path}: 'dataset_keys' must be a non-empty list of glob patterns, found {dataset_keys!r}")
+        raise ValueError(
+            f"policy preset {path}: 'dataset_keys' must be a non-empty list of glob patterns, found {dataset_keys!r}"
+        )
     overrides = {k: v for k, v in raw.items() if k not in RESERVED_KEYS and not k.startswith("_")}
     return PolicyPreset(
         spec=spec or str(path),

@@ -28,12 +28,24 @@ def run_config(q: QuickstartConfig) -> RunConfig:
     out = Path(q.output_dir).resolve()
     label = resolve_preset(q.policy).label
     return RunConfig(
-        name=PROTOCOL, policies=[q.policy], env=q.env, tasks=[q.task], n_demos=q.n_demos,
-        train_steps=q.train_steps, train_wall_s=None, policy_train_steps={label: q.train_steps},
-        batch_size=q.batch_size, log_freq=q.log_freq, n_eval_episodes=q.n_eval_episodes,
-        eval_seed_start=q.eval_seed_start, device=q.device, num_threads=q.num_threads, work_dir=out,
+        name=PROTOCOL,
+        policies=[q.policy],
+        env=q.env,
+        tasks=[q.task],
+        n_demos=q.n_demos,
+        train_steps=q.train_steps,
+        train_wall_s=None,
+        policy_train_steps={label: q.train_steps},
+        batch_size=q.batch_size,
+        log_freq=q.log_freq,
+        n_eval_episodes=q.n_eval_episodes,
+        eval_seed_start=q.eval_seed_start,
+        device=q.device,
+        num_threads=q.num_threads,
+        work_dir=out,
         record_workers=q.record_workers,
-        results_dir=results_dir(q), report=False,
+        results_dir=results_dir(q),
+        report=False,
     )
 
 
@@ -52,7 +64,7 @@ def loss_curve(train_log: Path) -> list[tuple[int, float]]:
     text = train_log.read_text(errors="replace").replace("\r", "\n") if train_log.exists() else ""
     for line in text.splitlines():
         if "step:" in line and "loss:" in line:
-            metrics = parse_train_metrics(line[line.find("step:"):])
+            metrics = parse_train_metrics(line[line.find("step:") :])
             if "step" in metrics and "loss" in metrics:
                 points[int(metrics["step"])] = metrics["loss"]
     return sorted(points.items())
@@ -74,14 +86,21 @@ def write_plot(curve: list[tuple[int, float]], successes: list[bool], path: Path
     ax_loss.grid(alpha=0.3)
     from matplotlib.patches import Patch
 
-    ax_eval.bar(range(len(successes)), [1] * len(successes),
-                color=["tab:green" if s else "tab:red" for s in successes])
+    ax_eval.bar(
+        range(len(successes)),
+        [1] * len(successes),
+        color=["tab:green" if s else "tab:red" for s in successes],
+    )
     ax_eval.set_ylim(0, 1.3)
     ax_eval.set_yticks([])
     ax_eval.set_xticks(range(len(successes)))
     ax_eval.set_xlabel("evaluation episode (unseen seed)")
-    ax_eval.legend(handles=[Patch(color="tab:green", label="success"), Patch(color="tab:red", label="failure")],
-                   loc="upper center", ncol=2, frameon=False)
+    ax_eval.legend(
+        handles=[Patch(color="tab:green", label="success"), Patch(color="tab:red", label="failure")],
+        loc="upper center",
+        ncol=2,
+        frameon=False,
+    )
     rate = sum(successes) / len(successes) if successes else float("nan")
     ax_eval.set_title(f"success per episode: {100 * rate:.0f}%")
     fig.suptitle(title)
@@ -108,15 +127,21 @@ def run_quickstart(q: QuickstartConfig, argv: list[str]) -> dict:
     if reused:
         # nothing runs, so this call's wall time says nothing: keep the results folder as it is
         bench.results_dir = Path(cfg.work_dir) / "results"
-    print(f"quickstart: {q.n_demos} scripted demos of {q.task} -> train {q.policy} ({q.train_steps} steps, "
-          f"batch {bench.batch_size_for(run)}) -> evaluate {q.n_eval_episodes} episodes (seeds "
-          f"{q.eval_seed_start}..{q.eval_seed_start + q.n_eval_episodes - 1})")
+    print(
+        f"quickstart: {q.n_demos} scripted demos of {q.task} -> train {q.policy} ({q.train_steps} steps, "
+        f"batch {bench.batch_size_for(run)}) -> evaluate {q.n_eval_episodes} episodes (seeds "
+        f"{q.eval_seed_start}..{q.eval_seed_start + q.n_eval_episodes - 1})"
+    )
     t0 = time.monotonic()
     row = bench.run_one(run)
     wall = time.monotonic() - t0
     successes = [bool(s) for s in row.get("episode_successes") or []]
-    plot = write_plot(loss_curve(run_dir / "train.log"), successes, Path(cfg.work_dir) / "quickstart.png",
-                      f"{run.preset.label} on {run.task}, {row['train_steps']} steps")
+    plot = write_plot(
+        loss_curve(run_dir / "train.log"),
+        successes,
+        Path(cfg.work_dir) / "quickstart.png",
+        f"{run.preset.label} on {run.task}, {row['train_steps']} steps",
+    )
     videos = sorted((run_dir / "eval").glob("videos/**/*.mp4"))
     row["quickstart"] = {
         "command": shlex.join(["flowpolicies-bench", "quickstart", *argv]),
@@ -126,8 +151,10 @@ def run_quickstart(q: QuickstartConfig, argv: list[str]) -> dict:
     }
     result = bench.result_path(run)
     write_result(row, result)
-    print(f"\nsuccess rate: {100 * row['success_rate']:.0f}% over {row['n_eval_episodes']} unseen-seed episodes "
-          f"({row['train_steps']} training steps in {row['train_wall_s']:.0f} s)")
+    print(
+        f"\nsuccess rate: {100 * row['success_rate']:.0f}% over {row['n_eval_episodes']} unseen-seed episodes "
+        f"({row['train_steps']} training steps in {row['train_wall_s']:.0f} s)"
+    )
     if videos:
         print(f"eval video: {videos[0]}")
     print(f"plot: {plot}")

@@ -16,17 +16,55 @@ from pathlib import Path
 SCHEMA_VERSION = 1
 
 REQUIRED: dict[str, list[str]] = {
-    "success": ["policy", "variant", "config", "env", "task", "preset", "seed", "n_demos",
-                "n_eval_episodes", "success_rate", "train_steps", "train_wall_s", "commit",
-                "machine", "commands"],
-    "latency": ["policy", "variant", "device", "batch_size", "chunk_ms_median", "chunk_ms_p90",
-                "baseline", "baseline_chunk_ms_median", "speedup", "commit", "machine"],
+    "success": [
+        "policy",
+        "variant",
+        "config",
+        "env",
+        "task",
+        "preset",
+        "seed",
+        "n_demos",
+        "n_eval_episodes",
+        "success_rate",
+        "train_steps",
+        "train_wall_s",
+        "commit",
+        "machine",
+        "commands",
+    ],
+    "latency": [
+        "policy",
+        "variant",
+        "device",
+        "batch_size",
+        "chunk_ms_median",
+        "chunk_ms_p90",
+        "baseline",
+        "baseline_chunk_ms_median",
+        "speedup",
+        "commit",
+        "machine",
+    ],
 }
 
 # Our own kinds beyond the contract (the report reads them).
 EXTRA_REQUIRED: dict[str, list[str]] = {
-    "flow_error": ["policy", "variant", "config", "env", "task", "preset", "seed", "heldout_seeds",
-                   "flow_epe_mm", "zero_flow_epe_mm", "commit", "machine", "commands"],
+    "flow_error": [
+        "policy",
+        "variant",
+        "config",
+        "env",
+        "task",
+        "preset",
+        "seed",
+        "heldout_seeds",
+        "flow_epe_mm",
+        "zero_flow_epe_mm",
+        "commit",
+        "machine",
+        "commands",
+    ],
 }
 
 

@@ -171,10 +171,19 @@ def _finished_training(run_dir: Path) -> TrainOutcome | None:
     done = _read_json(run_dir / "train_done.json")
     if done is None or not Path(done["checkpoint"]).exists():
         return None
-    return TrainOutcome(Path(done["checkpoint"]), done["steps"], done["wall_s"], done["commands"],
-                        done.get("stopped_early", False), done.get("calibration"), done.get("metrics", {}),
-                        list_checkpoints(run_dir / "train"), done.get("budget", {}),
-                        done.get("resumed_from_step"), done.get("commit"))
+    return TrainOutcome(
+        Path(done["checkpoint"]),
+        done["steps"],
+        done["wall_s"],
+        done["commands"],
+        done.get("stopped_early", False),
+        done.get("calibration"),
+        done.get("metrics", {}),
+        list_checkpoints(run_dir / "train"),
+        done.get("budget", {}),
+        done.get("resumed_from_step"),
+        done.get("commit"),
+    )
 
 
 def _read_json(path: Path) -> dict | None:
@@ -222,11 +231,13 @@ class Bench:
 
     # -- helpers -------------------------------------------------------------------------------
     def _bar(self, desc: str, total: int | None = None):
-        return tqdm(total=total, desc=desc, unit="", leave=True, disable=not self.show_progress,
-                    dynamic_ncols=True)
+        return tqdm(
+            total=total, desc=desc, unit="", leave=True, disable=not self.show_progress, dynamic_ncols=True
+        )
 
-    def _run(self, cmd: list[str], log_path: Path, desc: str, pattern: bytes | None = None,
-             **kw) -> CommandResult:
+    def _run(
+        self, cmd: list[str], log_path: Path, desc: str, pattern: bytes | None = None, **kw
+    ) -> CommandResult:
         if self.cfg.dry_run:
             print(shlex.join(cmd))
             return CommandResult(0, 0.0, False, log_path)
@@ -235,8 +246,9 @@ class Bench:
         return res
 
     def _fail(self, what: str, res: CommandResult) -> BenchError:
-        return BenchError(f"{what} failed (exit {res.returncode}); log {res.log_path}; "
-                          f"last lines:\n{res.tail()}")
+        return BenchError(
+            f"{what} failed (exit {res.returncode}); log {res.log_path}; last lines:\n{res.tail()}"
+        )
 
     def result_path(self, run: RunSpec) -> Path:
         return self.results_dir / f"{run.run_id(self.cfg.name)}.json"
@@ -246,11 +258,14 @@ class Bench:
 
     # -- 1. demonstrations ------------------------------------------------------------------------
     def _episode_range(self, n_demos: int | None, seed_start: int | None) -> tuple[int, int]:
-        return (self.cfg.n_demos if n_demos is None else int(n_demos),
-                self.cfg.demo_seed_start if seed_start is None else int(seed_start))
+        return (
+            self.cfg.n_demos if n_demos is None else int(n_demos),
+            self.cfg.demo_seed_start if seed_start is None else int(seed_start),
+        )
 
-    def dataset_name(self, env: str, task: str, *, n_demos: int | None = None,
-                     seed_start: int | None = None) -> str:
+    def dataset_name(
+        self, env: str, task: str, *, n_demos: int | None = None, seed_start: int | None = None
+    ) -> str:
         n_demos, seed_start = self._episode_range(n_demos, seed_start)
         flow = "" if self.cfg.scene_flow else "_noflow"
         extra = ""
@@ -259,8 +274,9 @@ class Bench:
             extra = f"_{digest[:8]}"
         return safe_name(f"{env}_{task}_n{n_demos}_s{seed_start}{flow}{extra}")
 
-    def ensure_dataset(self, env: str, task: str, *, n_demos: int | None = None,
-                       seed_start: int | None = None) -> Dataset:
+    def ensure_dataset(
+        self, env: str, task: str, *, n_demos: int | None = None, seed_start: int | None = None
+    ) -> Dataset:
         """The protocol's demos of ``task``, recorded once and reused; ``n_demos`` / ``seed_start`` ask for
         other episodes recorded the same way (a study's held-out episodes), cached under their own name."""
         n_demos, seed_start = self._episode_range(n_demos, seed_start)
@@ -290,15 +306,21 @@ class Bench:
         ]
         done = _read_json(marker)
         if done is not None and (root / "meta" / "info.json").exists():
-            return Dataset(root, repo_id, json.loads((root / "meta" / "info.json").read_text()),
-                           done.get("command"), done.get("wall_s"))
+            return Dataset(
+                root,
+                repo_id,
+                json.loads((root / "meta" / "info.json").read_text()),
+                done.get("command"),
+                done.get("wall_s"),
+            )
         if self.cfg.dry_run:
             print(shlex.join(cmd))
             guess = {"total_frames": 100 * n_demos, "features": {}}
             return Dataset(root, repo_id, guess, shlex.join(cmd), None)
         _move_aside(root)
-        res = self._run(cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({n_demos} demos)",
-                        b"recording")
+        res = self._run(
+            cmd, self.work / "logs" / f"record_{name}.log", f"record {task} ({n_demos} demos)", b"recording"
+        )
         if res.returncode != 0:
             raise self._fail(f"recording {task}", res)
         info = json.loads((root / "meta" / "info.json").read_text())
@@ -306,8 +328,10 @@ class Bench:
             raise BenchError(
                 f"recorder wrote {info.get('total_episodes')} episodes to {root}, expected {n_demos}"
             )
-        _write_json(marker, {"command": shlex.join(cmd), "wall_s": res.wall_s,
-                             "finished": dt.datetime.now().isoformat()})
+        _write_json(
+            marker,
+            {"command": shlex.join(cmd), "wall_s": res.wall_s, "finished": dt.datetime.now().isoformat()},
+        )
         ds = Dataset(root, repo_id, info, shlex.join(cmd), res.wall_s)
         self.check_seeds(ds)
         return ds
@@ -339,14 +363,17 @@ class Bench:
         with _exclusive(self.work / "datasets" / f"{name}.lock"):
             if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
                 _move_aside(root)
-                res = self._run(cmd, self.work / "logs" / f"merge_{name}.log",
-                                f"merge {len(tasks)} tasks' demos")
+                res = self._run(
+                    cmd, self.work / "logs" / f"merge_{name}.log", f"merge {len(tasks)} tasks' demos"
+                )
                 if res.returncode != 0:
                     raise self._fail(f"lerobot-edit-dataset merge of {[str(p.root) for p in parts]}", res)
                 episodes = json.loads((root / "meta" / "info.json").read_text()).get("total_episodes")
                 if episodes != len(tasks) * self.cfg.n_demos:
-                    raise BenchError(f"merge wrote {episodes} episodes to {root}, "
-                                     f"expected {len(tasks)} x {self.cfg.n_demos}")
+                    raise BenchError(
+                        f"merge wrote {episodes} episodes to {root}, "
+                        f"expected {len(tasks)} x {self.cfg.n_demos}"
+                    )
                 _write_json(marker, {"command": shlex.join(cmd), "tasks": tasks, "wall_s": res.wall_s})
         merged.info = json.loads((root / "meta" / "info.json").read_text())
         return merged
@@ -383,7 +410,8 @@ class Bench:
         keep = {k for k in feats if k in meta_cols or k == "action" or k.startswith("next.")}
         for k in feats:
             if any(fnmatch.fnmatchcase(k, p) for p in patterns) and not any(
-                    fnmatch.fnmatchcase(k, p) for p in preset.exclude_input_keys):
+                fnmatch.fnmatchcase(k, p) for p in preset.exclude_input_keys
+            ):
                 keep.add(k)
         drop = sorted(k for k in feats if k not in keep)
         if not drop:
@@ -408,8 +436,9 @@ class Bench:
         with _exclusive(ds.root.parent / f"{name}.lock"):
             if _read_json(marker) is None or not (root / "meta" / "info.json").exists():
                 _move_aside(root)
-                res = self._run(cmd, self.work / "logs" / f"view_{name}.log",
-                                f"dataset view ({len(keep)} columns)")
+                res = self._run(
+                    cmd, self.work / "logs" / f"view_{name}.log", f"dataset view ({len(keep)} columns)"
+                )
                 if res.returncode != 0:
                     raise self._fail(f"lerobot-edit-dataset remove_feature on {ds.root}", res)
                 _write_json(marker, {"command": shlex.join(cmd), "dropped": drop, "wall_s": res.wall_s})
@@ -418,8 +447,16 @@ class Bench:
         return view, sorted(keep)
 
     # -- 2. training ------------------------------------------------------------------------------
-    def train_command(self, run: RunSpec, ds: Dataset, out_dir: Path, steps: int, save_freq: int,
-                      log_freq: int, extra: list[str] = ()) -> list[str]:
+    def train_command(
+        self,
+        run: RunSpec,
+        ds: Dataset,
+        out_dir: Path,
+        steps: int,
+        save_freq: int,
+        log_freq: int,
+        extra: list[str] = (),
+    ) -> list[str]:
         p = run.preset
         cmd = [
             executable("lerobot-train"),
@@ -432,8 +469,9 @@ class Bench:
             feats = select_input_features(ds.info["features"], p.input_keys, p.exclude_input_keys)
             cmd.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
         elif p.input_keys:  # dry run before recording: show what will be selected
-            cmd.append(f"--policy.input_features=<{p.input_keys} minus {p.exclude_input_keys}, "
-                       "from the dataset>")
+            cmd.append(
+                f"--policy.input_features=<{p.input_keys} minus {p.exclude_input_keys}, from the dataset>"
+            )
         train = {
             "batch_size": self.cfg.batch_size,
             "num_workers": self.cfg.num_workers,
@@ -497,8 +535,9 @@ class Bench:
             if m:
                 marks.append((int(m.group(1)), t))
 
-        res = self._run(cmd, run_dir / "calibration.log", f"calibrate {run.preset.label}", b"Training",
-                        on_line=on_line)
+        res = self._run(
+            cmd, run_dir / "calibration.log", f"calibrate {run.preset.label}", b"Training", on_line=on_line
+        )
         if res.returncode != 0:
             raise self._fail(f"calibration training of {run.preset.label}", res)
         if self.cfg.dry_run:
@@ -514,8 +553,13 @@ class Bench:
             startup = max(0.0, first[1] - first[0] / rate)
         # Startup also includes the exit (writing the final checkpoint): measure it from the wall.
         startup = max(startup, res.wall_s - n / rate)
-        cal = {"steps_per_s": rate, "startup_s": startup, "steps": n, "wall_s": res.wall_s,
-               "command": shlex.join(cmd)}
+        cal = {
+            "steps_per_s": rate,
+            "startup_s": startup,
+            "steps": n,
+            "wall_s": res.wall_s,
+            "command": shlex.join(cmd),
+        }
         _write_json(run_dir / "calibration.json", cal)
         shutil.rmtree(out, ignore_errors=True)
         return cal
@@ -560,8 +604,11 @@ class Bench:
             # LeRobot's own policies may differ slightly (their data order restarts at the epoch).
             plan, resumed_from, model = resume
             steps, calibration, budget = plan["steps"], plan["calibration"], plan["budget"]
-            cmd = [executable("lerobot-train"), f"--config_path={model / 'train_config.json'}",
-                   "--resume=true"]
+            cmd = [
+                executable("lerobot-train"),
+                f"--config_path={model / 'train_config.json'}",
+                "--resume=true",
+            ]
             commands = plan["commands"] = [*plan["commands"], shlex.join(cmd)]
             spent = float(plan.get("wall_s_spent", 0.0))
             print(f"{run.run_id(self.cfg.name)}: resuming from step {resumed_from} of {steps} ({model})")
@@ -573,8 +620,11 @@ class Bench:
             if self.fixed_steps(run) is not None:
                 budget = {"steps": steps, "epochs": None, "wall_s": None, "fixed": True}
             else:
-                budget = {"steps": self.cfg.train_steps, "epochs": self.cfg.train_epochs,
-                          "wall_s": wall_budget}
+                budget = {
+                    "steps": self.cfg.train_steps,
+                    "epochs": self.cfg.train_epochs,
+                    "wall_s": wall_budget,
+                }
             commands: list[str] = []
             calibration = None
             save_freq = int(self.cfg.save_freq)
@@ -592,9 +642,16 @@ class Bench:
             log_freq = max(1, min(int(self.cfg.log_freq), steps))
             cmd = self.train_command(run, ds, train_dir, steps, save_freq, log_freq)
             commands.append(shlex.join(cmd))
-            plan = {"steps": steps, "save_freq": save_freq, "log_freq": log_freq, "command": shlex.join(cmd),
-                    "calibration": calibration, "budget": budget, "commands": commands,
-                    "commit": git_commit()}
+            plan = {
+                "steps": steps,
+                "save_freq": save_freq,
+                "log_freq": log_freq,
+                "command": shlex.join(cmd),
+                "calibration": calibration,
+                "budget": budget,
+                "commands": commands,
+                "commit": git_commit(),
+            }
         # the watchdog's budget counts the wall time earlier attempts already used
         wall_budget = self.wall_budget(run)
         deadline = wall_budget * self.cfg.wall_tolerance - spent if wall_budget else None
@@ -609,7 +666,7 @@ class Bench:
         def on_line(line: str, t: float):
             if " step:" in f" {line}" and "loss:" in line:
                 last_metrics.clear()
-                last_metrics.update(parse_train_metrics(line[line.find("step:"):]))
+                last_metrics.update(parse_train_metrics(line[line.find("step:") :]))
             if t - last_saved[0] > 30:  # so a resume after a kill knows how much budget is left
                 last_saved[0] = t
                 _write_json(run_dir / "train_plan.json", {**plan, "wall_s_spent": spent + t})
@@ -617,11 +674,18 @@ class Bench:
         if resumed_from is not None and resumed_from >= steps:  # killed after its last checkpoint was written
             res = CommandResult(0, 0.0, False, run_dir / "train.log")
         else:
-            res = self._run(cmd, run_dir / "train.log", f"train {run.preset.label} {run.task} s{run.seed}",
-                            b"Training", on_line=on_line, deadline_s=deadline)
+            res = self._run(
+                cmd,
+                run_dir / "train.log",
+                f"train {run.preset.label} {run.task} s{run.seed}",
+                b"Training",
+                on_line=on_line,
+                deadline_s=deadline,
+            )
         if self.cfg.dry_run:
-            return TrainOutcome(train_dir / "checkpoints" / "last" / "pretrained_model", steps, 0.0, commands,
-                                budget=budget)
+            return TrainOutcome(
+                train_dir / "checkpoints" / "last" / "pretrained_model", steps, 0.0, commands, budget=budget
+            )
         ckpts = list_checkpoints(train_dir)
         if res.returncode != 0 and not res.interrupted:
             raise self._fail(f"lerobot-train of {run.run_id(self.cfg.name)}", res)
@@ -630,14 +694,34 @@ class Bench:
         final_step, final = ckpts[-1]
         stopped = res.interrupted or final_step < steps
         wall = spent + res.wall_s
-        outcome = TrainOutcome(final, final_step, wall, commands, stopped, calibration, dict(last_metrics),
-                               ckpts, budget, resumed_from, plan.get("commit"))
-        _write_json(run_dir / "train_done.json", {
-            "checkpoint": str(final), "steps": final_step, "wall_s": wall, "commands": commands,
-            "stopped_early": stopped, "calibration": calibration, "metrics": outcome.metrics,
-            "budget": budget,
-            "resumed_from_step": resumed_from, "commit": outcome.commit,
-        })
+        outcome = TrainOutcome(
+            final,
+            final_step,
+            wall,
+            commands,
+            stopped,
+            calibration,
+            dict(last_metrics),
+            ckpts,
+            budget,
+            resumed_from,
+            plan.get("commit"),
+        )
+        _write_json(
+            run_dir / "train_done.json",
+            {
+                "checkpoint": str(final),
+                "steps": final_step,
+                "wall_s": wall,
+                "commands": commands,
+                "stopped_early": stopped,
+                "calibration": calibration,
+                "metrics": outcome.metrics,
+                "budget": budget,
+                "resumed_from_step": resumed_from,
+                "commit": outcome.commit,
+            },
+        )
         return outcome
 
     # -- 3. evaluation ----------------------------------------------------------------------------
@@ -657,8 +741,9 @@ class Bench:
             *self.cfg.eval_args,
         ]
 
-    def evaluate(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int,
-                 desc: str) -> tuple[dict, str, float]:
+    def evaluate(
+        self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int, desc: str
+    ) -> tuple[dict, str, float]:
         """(eval_info.json, command, wall seconds); reuses a finished evaluation."""
         cmd = self.eval_command(run, checkpoint, out_dir, n_episodes)
         info_path = out_dir / "eval_info.json"
@@ -683,12 +768,19 @@ class Bench:
         """What must match for an existing result to count as this run (resume check)."""
         c = self.cfg
         return {
-            "n_demos": c.n_demos, "demo_seed_start": c.demo_seed_start, "scene_flow": c.scene_flow,
-            "train_steps": c.train_steps, "train_epochs": c.train_epochs, "train_wall_s": c.train_wall_s,
-            "batch_size": self.batch_size_for(run), "n_eval_episodes": c.n_eval_episodes,
-            "eval_seed_start": c.eval_seed_start, "env_args": list(c.env_args),
+            "n_demos": c.n_demos,
+            "demo_seed_start": c.demo_seed_start,
+            "scene_flow": c.scene_flow,
+            "train_steps": c.train_steps,
+            "train_epochs": c.train_epochs,
+            "train_wall_s": c.train_wall_s,
+            "batch_size": self.batch_size_for(run),
+            "n_eval_episodes": c.n_eval_episodes,
+            "eval_seed_start": c.eval_seed_start,
+            "env_args": list(c.env_args),
             "train_args": list(c.train_args),
-            "policy_overrides": run.preset.policy_overrides, "curve_eval_episodes": c.curve_eval_episodes,
+            "policy_overrides": run.preset.policy_overrides,
+            "curve_eval_episodes": c.curve_eval_episodes,
             "save_freq": c.save_freq,
             # only when listed, so adding a fixed count for one preset leaves the others' rows current
             **({"fixed_steps": self.fixed_steps(run)} if self.fixed_steps(run) is not None else {}),
@@ -711,13 +803,21 @@ class Bench:
         # multitask: one training shared by the tasks' runs (the first trains, the others reuse it)
         outcome = self.train(run, train_ds, self.train_run_dir(run))
         info, eval_cmd, eval_wall = self.evaluate(
-            run, outcome.checkpoint, run_dir / "eval", self.cfg.n_eval_episodes,
-            f"eval {run.preset.label} {run.task} ({self.cfg.n_eval_episodes} ep)")
+            run,
+            outcome.checkpoint,
+            run_dir / "eval",
+            self.cfg.n_eval_episodes,
+            f"eval {run.preset.label} {run.task} ({self.cfg.n_eval_episodes} ep)",
+        )
         overall = info.get("overall", {})
         records = [self.ensure_dataset(run.env, t) for t in run.train_tasks] if run.train_tasks else [ds]
-        commands = [d.record_command for d in records if d.record_command] + (
-            [source.merge_command] if source.merge_command else []) + (
-            [train_ds.view_command] if train_ds.view_command else []) + outcome.commands + [eval_cmd]
+        commands = (
+            [d.record_command for d in records if d.record_command]
+            + ([source.merge_command] if source.merge_command else [])
+            + ([train_ds.view_command] if train_ds.view_command else [])
+            + outcome.commands
+            + [eval_cmd]
+        )
 
         curve = []
         if self.cfg.curve_eval_episodes > 0:
@@ -725,13 +825,23 @@ class Bench:
                 if ckpt == outcome.checkpoint:
                     continue
                 c_info, c_cmd, _ = self.evaluate(
-                    run, ckpt, run_dir / f"eval_step{step:08d}", self.cfg.curve_eval_episodes,
-                    f"curve eval step {step}")
+                    run,
+                    ckpt,
+                    run_dir / f"eval_step{step:08d}",
+                    self.cfg.curve_eval_episodes,
+                    f"curve eval step {step}",
+                )
                 commands.append(c_cmd)
-                curve.append({"step": step, "success_rate": _rate(c_info),
-                              "n_episodes": c_info["overall"].get("n_episodes")})
-            curve.append({"step": outcome.steps, "success_rate": _rate(info),
-                          "n_episodes": overall.get("n_episodes")})
+                curve.append(
+                    {
+                        "step": step,
+                        "success_rate": _rate(c_info),
+                        "n_episodes": c_info["overall"].get("n_episodes"),
+                    }
+                )
+            curve.append(
+                {"step": outcome.steps, "success_rate": _rate(info), "n_episodes": overall.get("n_episodes")}
+            )
 
         per_episode = [ep for t in info.get("per_task", []) for ep in _episodes(t)]
         eval_commit = git_commit()
@@ -771,9 +881,14 @@ class Bench:
             "record_wall_s": round(ds.record_wall_s, 2) if ds.record_wall_s else None,
             "run_wall_s": round(time.monotonic() - t0, 2),
             "curve": curve or None,
-            "dataset": {"repo_id": ds.repo_id, "train_repo_id": train_ds.repo_id, "train_columns": kept,
-                        "total_episodes": source.info.get("total_episodes"),
-                        "total_frames": source.info.get("total_frames"), "fps": ds.info.get("fps")},
+            "dataset": {
+                "repo_id": ds.repo_id,
+                "train_repo_id": train_ds.repo_id,
+                "train_columns": kept,
+                "total_episodes": source.info.get("total_episodes"),
+                "total_frames": source.info.get("total_frames"),
+                "fps": ds.info.get("fps"),
+            },
             "train_tasks": list(run.train_tasks) or None,  # multitask: the tasks the one policy learned
             "videos": [repo_relative(p) for p in overall.get("video_paths", [])][:3],
             "device": self.cfg.device,
@@ -802,8 +917,10 @@ class Bench:
                 continue
             print(f"[{i}/{len(runs)}] {rid}")
             row = self.run_one(run)
-            print(f"[{i}/{len(runs)}] {rid}: success {row['success_rate']:.2f} over {row['n_eval_episodes']} "
-                  f"episodes after {row['train_steps']} steps ({row['train_wall_s']:.0f} s training)")
+            print(
+                f"[{i}/{len(runs)}] {rid}: success {row['success_rate']:.2f} over {row['n_eval_episodes']} "
+                f"episodes after {row['train_steps']} steps ({row['train_wall_s']:.0f} s training)"
+            )
             rows.append(row)
         return rows
 

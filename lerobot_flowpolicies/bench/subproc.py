@@ -116,8 +116,12 @@ def run_command(
                 elif proc.poll() is not None:
                     break
                 elapsed = time.monotonic() - start
-                if (deadline_s is not None and elapsed > deadline_s and proc.poll() is None
-                        and (stop_sent_at is None or (elapsed - stop_sent_at > grace_s and signals))):
+                if (
+                    deadline_s is not None
+                    and elapsed > deadline_s
+                    and proc.poll() is None
+                    and (stop_sent_at is None or (elapsed - stop_sent_at > grace_s and signals))
+                ):
                     sig = signals.pop(0) if signals else signal.SIGKILL
                     interrupted = True
                     stop_sent_at = elapsed

@@ -22,7 +22,9 @@ class ScriptedExpert(abc.ABC):
         or benchmark in the error, so a typo in ``--expert_variant`` fails before anything is recorded."""
         variant = variant or cls.variants[0]
         if variant not in cls.variants:
-            raise ValueError(f"expert_variant={variant!r} is not a {scripts_of} script; available: {list(cls.variants)}")
+            raise ValueError(
+                f"expert_variant={variant!r} is not a {scripts_of} script; available: {list(cls.variants)}"
+            )
         return variant
 
     @abc.abstractmethod
@@ -93,5 +95,7 @@ def make_expert(env_config, variant: str | None = None) -> ScriptedExpert:
         if module is not None:
             __import__(f"lerobot_flowpolicies.data.{module}")
     if env_type not in _EXPERT_FACTORIES:
-        raise ValueError(f"no scripted expert for env type {env_type!r}; available: {sorted(_EXPERT_FACTORIES)}")
+        raise ValueError(
+            f"no scripted expert for env type {env_type!r}; available: {sorted(_EXPERT_FACTORIES)}"
+        )
     return _EXPERT_FACTORIES[env_type](env_config, variant)

@@ -141,8 +141,14 @@ class AlohaWaypointExpert(ScriptedExpert):
 
         sim = getattr(self, "_ee_sim", None)
         if sim is None or sim.task != env.task:
-            sim = Aloha3DEnv(env.task, control="ee", cameras=(env.cameras[0],), image_height=8, image_width=8,
-                             episode_length=env._max_episode_steps)
+            sim = Aloha3DEnv(
+                env.task,
+                control="ee",
+                cameras=(env.cameras[0],),
+                image_height=8,
+                image_width=8,
+                episode_length=env._max_episode_steps,
+            )
             self._ee_sim = sim
             inv_model = mujoco.MjModel.from_xml_path(str(_assets_dir() / sim.spec_.joint_xml))
             inv_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT

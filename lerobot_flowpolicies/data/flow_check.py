@@ -25,7 +25,11 @@ def _restore(env, state):
 
 
 def scene_flow_label_errors(
-    root: str | Path, repo_id: str, episode: int = 0, frame_stride: int = 8, offsets: tuple[int, ...] = (4, 8, 16)
+    root: str | Path,
+    repo_id: str,
+    episode: int = 0,
+    frame_stride: int = 8,
+    offsets: tuple[int, ...] = (4, 8, 16),
 ) -> np.ndarray:
     """Label errors in metres for visible points on moving bodies of one recorded episode."""
     import mujoco
@@ -38,7 +42,9 @@ def scene_flow_label_errors(
     cols = ds.hf_dataset.with_format("numpy")
     seed = int(np.asarray(cols["episode_seed"]).ravel()[0])
     if seed != meta["episode_seeds"][episode]:
-        raise ValueError(f"episode {episode}: frame seed {seed} != recorded seed {meta['episode_seeds'][episode]}")
+        raise ValueError(
+            f"episode {episode}: frame seed {seed} != recorded seed {meta['episode_seeds'][episode]}"
+        )
     env = env_from_recording(meta)
     camera = env.cameras[0]
     actions = executed_actions(meta, env, seed, np.asarray(cols[keys.ACTION]))
@@ -81,4 +87,3 @@ def scene_flow_label_errors(
                 if hit >= 0 and body == seen_on[j]:  # still visible, on the body it was seen on
                     errors.append(abs(hit - dist))
     return np.asarray(errors)
-

@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 from lerobot_flowpolicies.integration import keys
+from lerobot_flowpolicies.integration.processor_steps import check_depth_metres
 from lerobot_flowpolicies.spatial import geometry
 from lerobot_flowpolicies.spatial.calibration import load_calibration_file, parse_calibration
-from lerobot_flowpolicies.integration.processor_steps import check_depth_metres
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,11 @@ class TrackError(ValueError):
 
 
 def lift_tracks(
-    tracks: np.ndarray, visible: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: np.ndarray,
+    world_from_camera: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """2D tracks (T, N, 2) + visibility (T, N) + metric depth (T, H, W) -> world points (T, N, 3), known (T, N).
 
@@ -60,9 +64,13 @@ def lift_tracks(
         raise TrackError(f"tracks must be (T, N, 2) pixel coordinates (u, v), got shape {tracks.shape}")
     t_len, n = tracks.shape[:2]
     if visible.shape != (t_len, n):
-        raise TrackError(f"visibility must be (T, N) = {(t_len, n)} like the tracks, got shape {visible.shape}")
+        raise TrackError(
+            f"visibility must be (T, N) = {(t_len, n)} like the tracks, got shape {visible.shape}"
+        )
     if depth_m.ndim != 3 or depth_m.shape[0] != t_len:
-        raise TrackError(f"depth must be (T, H, W) with T = {t_len} frames like the tracks, got shape {depth_m.shape}")
+        raise TrackError(
+            f"depth must be (T, H, W) with T = {t_len} frames like the tracks, got shape {depth_m.shape}"
+        )
     h, w = depth_m.shape[1:]
     finite = np.isfinite(tracks).all(axis=-1)
     ui = np.rint(np.where(finite, tracks[..., 0], -1)).astype(np.int64)
@@ -75,7 +83,8 @@ def lift_tracks(
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     cam = np.stack([(tracks[..., 0] - cx) / fx * z, (tracks[..., 1] - cy) / fy * z, z], axis=-1)
     world = geometry.transform_points(
-        torch.as_tensor(np.nan_to_num(cam), dtype=torch.float64), torch.as_tensor(world_from_camera, dtype=torch.float64)
+        torch.as_tensor(np.nan_to_num(cam), dtype=torch.float64),
+        torch.as_tensor(world_from_camera, dtype=torch.float64),
     ).numpy()
     world[~known] = np.nan
     return world, known
@@ -99,12 +108,16 @@ def flow_labels_from_points(
     known = np.asarray(known).astype(bool)
     t_len, n = known.shape
     if points.shape != (t_len, n, 3):
-        raise TrackError(f"points must be (T, N, 3) = {(t_len, n, 3)} like the known mask, got shape {points.shape}")
+        raise TrackError(
+            f"points must be (T, N, 3) = {(t_len, n, 3)} like the known mask, got shape {points.shape}"
+        )
     candidates = known.copy()
     if (bounds_min is None) != (bounds_max is None):
         raise TrackError("give both bounds_min and bounds_max, or neither")
     if bounds_min is not None:
-        candidates &= geometry.crop_mask(torch.as_tensor(np.nan_to_num(points)), bounds_min, bounds_max).numpy()
+        candidates &= geometry.crop_mask(
+            torch.as_tensor(np.nan_to_num(points)), bounds_min, bounds_max
+        ).numpy()
     query = np.zeros((t_len, num_queries, 3), dtype=np.float32)
     disp = np.zeros((t_len, horizon, num_queries, 3), dtype=np.float32)
     valid = np.zeros((t_len, horizon, num_queries), dtype=np.float32)
@@ -128,7 +141,11 @@ def flow_labels_from_points(
 
 
 def _calibration_for(calibration: Mapping | str | Path, camera: str) -> tuple[np.ndarray, np.ndarray]:
-    parsed = parse_calibration(dict(calibration)) if isinstance(calibration, Mapping) else load_calibration_file(calibration)
+    parsed = (
+        parse_calibration(dict(calibration))
+        if isinstance(calibration, Mapping)
+        else load_calibration_file(calibration)
+    )
     if camera not in parsed:
         raise TrackError(f"calibration has no camera {camera!r}; it has {sorted(parsed)}")
     return parsed[camera]["intrinsics"], parsed[camera]["extrinsics"]
@@ -142,7 +159,9 @@ def episode_depth_metres(dataset, episode: int, depth_key: str) -> np.ndarray:
     frames = []
     for i in range(start, stop):
         d = torch.as_tensor(dataset[i][depth_key]).float() * scale
-        frames.append(check_depth_metres(d, f"{depth_key} (episode {episode}, frame {i - start})", "m")[0].numpy())
+        frames.append(
+            check_depth_metres(d, f"{depth_key} (episode {episode}, frame {i - start})", "m")[0].numpy()
+        )
     return np.stack(frames)
 
 
@@ -170,7 +189,9 @@ def add_flow_labels_from_tracks(
 
     depth_key = keys.depth_key(camera)
     if depth_key not in dataset.meta.features:
-        raise TrackError(f"dataset {dataset.repo_id!r} has no {depth_key!r} to lift tracks of camera {camera!r} with")
+        raise TrackError(
+            f"dataset {dataset.repo_id!r} has no {depth_key!r} to lift tracks of camera {camera!r} with"
+        )
     present = [k for k in keys.SCENE_FLOW_KEYS if k in dataset.meta.features]
     if present:
         raise TrackError(f"dataset {dataset.repo_id!r} already has flow labels {present}")
@@ -186,25 +207,41 @@ def add_flow_labels_from_tracks(
             raise TrackError(f"episode {ep}: tracks cover {len(track)} frames, the episode has {len(depth)}")
         points, known = lift_tracks(track, vis, depth, intrinsics, extrinsics)
         labels[ep] = flow_labels_from_points(points, known, num_queries, horizon, bounds_min, bounds_max)
-        log.info("episode %d: %.0f%% of track points known, %.0f%% of label steps valid", ep,
-                 100 * known.mean(), 100 * labels[ep][keys.FLOW_VALID].mean())
+        log.info(
+            "episode %d: %.0f%% of track points known, %.0f%% of label steps valid",
+            ep,
+            100 * known.mean(),
+            100 * labels[ep][keys.FLOW_VALID].mean(),
+        )
 
-    shapes = {keys.FLOW_QUERY_POINTS: (num_queries, 3), keys.FLOW_DISPLACEMENTS: (horizon, num_queries, 3),
-              keys.FLOW_VALID: (horizon, num_queries)}
+    shapes = {
+        keys.FLOW_QUERY_POINTS: (num_queries, 3),
+        keys.FLOW_DISPLACEMENTS: (horizon, num_queries, 3),
+        keys.FLOW_VALID: (horizon, num_queries),
+    }
     features = {
-        name: ((lambda row, ep, i, name=name: labels[int(ep)][name][int(i)]),
-               {"dtype": "float32", "shape": shape, "names": None})
+        name: (
+            (lambda row, ep, i, name=name: labels[int(ep)][name][int(i)]),
+            {"dtype": "float32", "shape": shape, "names": None},
+        )
         for name, shape in shapes.items()
     }
     out = add_features(dataset, features, output_dir=output_dir, repo_id=repo_id or f"{dataset.repo_id}_flow")
     feats = {k: {"dtype": "float32", "shape": s} for k, s in shapes.items()}
     stats = aggregate_stats([compute_episode_stats(labels[ep], feats) for ep in sorted(labels)])
     write_stats({**out.meta.stats, **stats}, Path(output_dir))
-    (Path(output_dir) / "meta" / "flowpolicies_flow_from_tracks.json").write_text(json.dumps({
-        "camera": camera, "num_queries": num_queries, "flow_horizon": horizon,
-        "bounds_min": list(bounds_min) if bounds_min is not None else None,
-        "bounds_max": list(bounds_max) if bounds_max is not None else None,
-    }, indent=2))
+    (Path(output_dir) / "meta" / "flowpolicies_flow_from_tracks.json").write_text(
+        json.dumps(
+            {
+                "camera": camera,
+                "num_queries": num_queries,
+                "flow_horizon": horizon,
+                "bounds_min": list(bounds_min) if bounds_min is not None else None,
+                "bounds_max": list(bounds_max) if bounds_max is not None else None,
+            },
+            indent=2,
+        )
+    )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     return LeRobotDataset(out.repo_id, root=output_dir)

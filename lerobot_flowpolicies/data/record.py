@@ -25,14 +25,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from lerobot_flowpolicies.integration import keys
-from lerobot_flowpolicies.spatial.calibration import validate_extrinsics, validate_intrinsics
-from lerobot_flowpolicies.data.experts import ExecutionNoise, make_expert
 from lerobot.envs.configs import EnvConfig
 
+from lerobot_flowpolicies.data.experts import ExecutionNoise, make_expert
 from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.integration.recording import RECORDING_META, env_config_from_recording
+from lerobot_flowpolicies.spatial.calibration import validate_extrinsics, validate_intrinsics
 
 FLOW_QUERY_POINTS_MODES = ("per_frame", "tracked")  # the 3dfdp policy's query_points values
 
@@ -97,14 +96,24 @@ def dataset_features(cfg: RecordConfig, state_dim: int, action_dim: int, ee_dim:
     feats: dict[str, dict] = {
         keys.OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
         keys.ACTION: {"dtype": "float32", "shape": (action_dim,), "names": None},
-        keys.OBS_POINT_CLOUD: {"dtype": "float32", "shape": (env.num_points, 6), "names": ["point", "xyzrgb"]},
+        keys.OBS_POINT_CLOUD: {
+            "dtype": "float32",
+            "shape": (env.num_points, 6),
+            "names": ["point", "xyzrgb"],
+        },
         keys.OBS_EE_POSE: {"dtype": "float32", "shape": (ee_dim,), "names": None},
         "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
     }
     for cam in env.cameras:
-        feats[keys.rgb_key(cam)] = {"dtype": rgb_dtype, "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        feats[keys.rgb_key(cam)] = {
+            "dtype": rgb_dtype,
+            "shape": (h, w, 3),
+            "names": ["height", "width", "channels"],
+        }
         feats[keys.depth_key(cam)] = {
-            "dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
+            "dtype": "image",
+            "shape": (h, w, 1),
+            "names": ["height", "width", "channels"],
             "info": {"is_depth_map": True},
         }
         feats[keys.intrinsics_key(cam)] = {"dtype": "float32", "shape": (3, 3), "names": None}
@@ -139,7 +148,9 @@ def run_episode(seed: int) -> dict:
     env, expert, cfg = _WORKER["env"], _WORKER["expert"], _WORKER["cfg"]
     obs, _ = env.reset(seed=seed)
     expert.reset(env, seed)
-    noise = ExecutionNoise.for_episode(expert, env, seed, cfg["action_noise_std"], cfg["action_noise_correlation"])
+    noise = ExecutionNoise.for_episode(
+        expert, env, seed, cfg["action_noise_std"], cfg["action_noise_correlation"]
+    )
     frames, poses, body_ids = [], [], []
     success = False
     for _ in range(env._max_episode_steps):
@@ -159,8 +170,14 @@ def run_episode(seed: int) -> dict:
     episode = [_frame_dict(o, a, env.cameras, seed) for o, a in frames]
     if cfg["scene_flow"]:
         poses.append(env.body_poses())  # pose after the last action, so the last frame has a next step
-        _add_scene_flow(episode, np.stack(poses), body_ids, cfg["flow_num_queries"], cfg["flow_horizon"],
-                        cfg["flow_query_points"])
+        _add_scene_flow(
+            episode,
+            np.stack(poses),
+            body_ids,
+            cfg["flow_num_queries"],
+            cfg["flow_horizon"],
+            cfg["flow_query_points"],
+        )
     return {"seed": seed, "success": True, "frames": episode}
 
 
@@ -180,8 +197,14 @@ def _frame_dict(obs: dict, action: np.ndarray, cameras, seed: int) -> dict:
     return frame
 
 
-def _add_scene_flow(episode: list[dict], poses: np.ndarray, body_ids: list[np.ndarray], m: int, horizon: int,
-                    query_points: str = "per_frame"):
+def _add_scene_flow(
+    episode: list[dict],
+    poses: np.ndarray,
+    body_ids: list[np.ndarray],
+    m: int,
+    horizon: int,
+    query_points: str = "per_frame",
+):
     """Flow labels of every frame; ``query_points="tracked"`` follows the first frame's FPS points."""
     from lerobot_flowpolicies.data.scene_flow import scene_flow_labels, select_query_points, tracked_points
 
@@ -245,11 +268,15 @@ def record(cfg: RecordConfig) -> Path:
     from tqdm import tqdm
 
     env_cfg = cfg.env
-    expert = make_expert(env_cfg, cfg.expert_variant)  # fail fast on an unknown task or env type, before any file is written
+    expert = make_expert(
+        env_cfg, cfg.expert_variant
+    )  # fail fast on an unknown task or env type, before any file is written
     root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
     if root.exists():
         if not cfg.overwrite:
-            raise FileExistsError(f"dataset root {str(root)!r} already exists; pass --overwrite=true to replace it")
+            raise FileExistsError(
+                f"dataset root {str(root)!r} already exists; pass --overwrite=true to replace it"
+            )
         shutil.rmtree(root)
     root.parent.mkdir(parents=True, exist_ok=True)
     _check_disk(root.parent, cfg)
@@ -272,13 +299,23 @@ def record(cfg: RecordConfig) -> Path:
 
     features = dataset_features(cfg, state_dim, action_dim, ee_dim)
     dataset = LeRobotDataset.create(
-        cfg.dataset.repo_id, fps=env_cfg.fps, features=features, root=root, robot_type=env_cfg.type,
+        cfg.dataset.repo_id,
+        fps=env_cfg.fps,
+        features=features,
+        root=root,
+        robot_type=env_cfg.type,
         use_videos=cfg.dataset.video,
     )
-    cfg_dict = {"env": _env_fields(env_cfg), "scene_flow": cfg.scene_flow,
-                "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
-                "flow_query_points": cfg.flow_query_points, "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation,
-                "expert_variant": cfg.expert_variant}
+    cfg_dict = {
+        "env": _env_fields(env_cfg),
+        "scene_flow": cfg.scene_flow,
+        "flow_num_queries": cfg.flow_num_queries,
+        "flow_horizon": cfg.flow_horizon,
+        "flow_query_points": cfg.flow_query_points,
+        "action_noise_std": cfg.action_noise_std,
+        "action_noise_correlation": cfg.action_noise_correlation,
+        "expert_variant": cfg.expert_variant,
+    }
     max_attempts = cfg.max_attempts or 5 * cfg.num_episodes
     seeds = range(cfg.seed_start, cfg.seed_start + max_attempts)
     kept, rejected, frames_written = [], [], 0
@@ -319,21 +356,32 @@ def record(cfg: RecordConfig) -> Path:
         wall = time.perf_counter() - start
         tried = len(kept) + len(rejected)
         summary = {
-            "env": env_cfg.type, "task": env_cfg.task, "env_config": _env_fields(env_cfg),
-            "episode_seeds": kept, "rejected_seeds": rejected,
+            "env": env_cfg.type,
+            "task": env_cfg.task,
+            "env_config": _env_fields(env_cfg),
+            "episode_seeds": kept,
+            "rejected_seeds": rejected,
             "acceptance_rate": len(kept) / tried if tried else 0.0,
-            "frames": frames_written, "wall_s": wall, "frames_per_s": frames_written / wall if wall else 0.0,
-            "num_workers": cfg.num_workers, "scene_flow": cfg.scene_flow,
-            "flow_num_queries": cfg.flow_num_queries, "flow_horizon": cfg.flow_horizon,
+            "frames": frames_written,
+            "wall_s": wall,
+            "frames_per_s": frames_written / wall if wall else 0.0,
+            "num_workers": cfg.num_workers,
+            "scene_flow": cfg.scene_flow,
+            "flow_num_queries": cfg.flow_num_queries,
+            "flow_horizon": cfg.flow_horizon,
             "flow_query_points": cfg.flow_query_points,
-            "action_noise_std": cfg.action_noise_std, "action_noise_correlation": cfg.action_noise_correlation,
+            "action_noise_std": cfg.action_noise_std,
+            "action_noise_correlation": cfg.action_noise_correlation,
             "expert_variant": expert.variant,
         }
         (root / RECORDING_META).write_text(json.dumps(summary, indent=2))
     if len(kept) < cfg.num_episodes:
         logging.warning(
             "only %d of %d requested episodes succeeded within %d seeds (acceptance %.0f%%)",
-            len(kept), cfg.num_episodes, tried, 100 * summary["acceptance_rate"],
+            len(kept),
+            cfg.num_episodes,
+            tried,
+            100 * summary["acceptance_rate"],
         )
     print(
         f"recorded {len(kept)} episodes ({frames_written} frames, {summary['frames_per_s']:.1f} frames/s, "

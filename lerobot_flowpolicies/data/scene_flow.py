@@ -34,7 +34,9 @@ def from_body_frame(local: np.ndarray, body_ids: np.ndarray, poses: np.ndarray) 
 
 def select_query_points(point_cloud_xyz: np.ndarray, num_queries: int) -> np.ndarray:
     """Deterministic FPS indices on one frame's cloud: the very rule the policy uses at inference."""
-    idx, _ = farthest_point_sampling(torch.as_tensor(point_cloud_xyz[None, :, :3], dtype=torch.float32), num_queries)
+    idx, _ = farthest_point_sampling(
+        torch.as_tensor(point_cloud_xyz[None, :, :3], dtype=torch.float32), num_queries
+    )
     return idx[0].numpy()
 
 

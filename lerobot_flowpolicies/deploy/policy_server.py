@@ -143,8 +143,10 @@ class FlowPolicyServer(lerobot_server.PolicyServer):
         try:
             result = super().SendPolicyInstructions(setup, context)
         except Exception as e:  # noqa: BLE001
-            failure = (f"could not load the {specs.policy_type} checkpoint "
-                       f"{specs.pretrained_name_or_path!r}: {type(e).__name__}: {e}")
+            failure = (
+                f"could not load the {specs.policy_type} checkpoint "
+                f"{specs.pretrained_name_or_path!r}: {type(e).__name__}: {e}"
+            )
         if failure is not None:
             self._unload()
             _abort(context, grpc.StatusCode.INVALID_ARGUMENT, failure)
@@ -169,7 +171,8 @@ class FlowPolicyServer(lerobot_server.PolicyServer):
             raise CheckpointError(
                 f"--temporal_ensemble_coeff={coeff}: expected a 3dfa checkpoint with end-effector pose "
                 f"actions (ee_quat / ee_6d), found a {what} checkpoint ({specs.pretrained_name_or_path}); "
-                "restart the server without it", grpc.StatusCode.FAILED_PRECONDITION,
+                "restart the server without it",
+                grpc.StatusCode.FAILED_PRECONDITION,
             )
         rename = dict(specs.rename_map or getattr(self.config, "rename_map", None) or {})
         features = served_robot_features(
@@ -191,7 +194,8 @@ class FlowPolicyServer(lerobot_server.PolicyServer):
                 log.warning(
                     "the checkpoint sets %s=%s, which select_action applies; the server predicts whole "
                     "chunks and does not (ensembling: --temporal_ensemble_coeff; docs/deployment.md)",
-                    option, getattr(cfg, option),
+                    option,
+                    getattr(cfg, option),
                 )
 
     # -- observations ------------------------------------------------------------------------
@@ -226,8 +230,9 @@ class FlowPolicyServer(lerobot_server.PolicyServer):
         return actions
 
     def _model_ready(self, timed_observation):
-        raw = depth_for_checkpoint(timed_observation.get_observation(), self.lerobot_features,
-                                   self.policy.config.depth_unit)
+        raw = depth_for_checkpoint(
+            timed_observation.get_observation(), self.lerobot_features, self.policy.config.depth_unit
+        )
         return dataclasses.replace(timed_observation, observation=raw)
 
     def _predict_action_chunk(self, observation_t):
@@ -241,8 +246,10 @@ class FlowPolicyServer(lerobot_server.PolicyServer):
             chunk = super()._predict_action_chunk(self._current)
             return chunk if self._ensembler is None else self._ensembler(chunk)
         except Exception as e:
-            message = (f"observation #{observation_t.get_timestep()} could not be served by the "
-                       f"{self.policy_type} checkpoint: {type(e).__name__}: {e}")
+            message = (
+                f"observation #{observation_t.get_timestep()} could not be served by the "
+                f"{self.policy_type} checkpoint: {type(e).__name__}: {e}"
+            )
             self._failure.error = (e, message)
             raise
 
@@ -281,17 +288,22 @@ def _checkpoint_config(policy_type: str, path: str):
     if local.is_file():
         raise CheckpointError(
             f"checkpoint {path!r}: expected a checkpoint directory (config.json, model.safetensors, "
-            "policy_preprocessor.json), found a file", grpc.StatusCode.NOT_FOUND,
+            "policy_preprocessor.json), found a file",
+            grpc.StatusCode.NOT_FOUND,
         )
     try:
         cfg = PreTrainedConfig.from_pretrained(path)
     except Exception as e:  # noqa: BLE001  (missing, offline Hub, unreadable config.json)
-        where = ("the directory exists but its config.json could not be read" if local.is_dir()
-                 else "no such directory on the server (the path is the server's, not the robot's), and not "
-                      "loadable as a Hub repo id")
+        where = (
+            "the directory exists but its config.json could not be read"
+            if local.is_dir()
+            else "no such directory on the server (the path is the server's, not the robot's), and not "
+            "loadable as a Hub repo id"
+        )
         raise CheckpointError(
             f"checkpoint {path!r} not found: expected a checkpoint directory with config.json; {where} "
-            f"({type(e).__name__}: {e})", grpc.StatusCode.NOT_FOUND,
+            f"({type(e).__name__}: {e})",
+            grpc.StatusCode.NOT_FOUND,
         ) from e
     if cfg.type != policy_type:
         raise CheckpointError(
@@ -332,8 +344,11 @@ def main() -> None:
     # registration (lerobot_flowpolicies/__init__.py).
     register_third_party_plugins()  # as LeRobot's robot_client does: other plugins' policies too
     if not install_policy_server_patch():
-        log.warning("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1: running LeRobot's stock policy server, "
-                    "which refuses %s", ", ".join(FLOW_POLICY_TYPES))
+        log.warning(
+            "FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH=1: running LeRobot's stock policy server, "
+            "which refuses %s",
+            ", ".join(FLOW_POLICY_TYPES),
+        )
     cfg = draccus.parse(FlowPolicyServerConfig)
     lerobot_server.serve.__wrapped__(cfg)  # LeRobot's serve itself (the draccus wrapper parses its own class)
 

@@ -28,11 +28,11 @@ ROBOT_DEPTH_DTYPE = np.uint16  # LeRobot's depth cameras (RealSense `read_latest
 # Inputs a robot client cannot send: LeRobot's client has only joint/pose floats and camera frames.
 NOT_FROM_A_ROBOT = {
     keys.OBS_POINT_CLOUD: "a recorded point cloud; train on depth + --policy.calibration_file so the server "
-                          "builds the cloud from the robot's depth",
+    "builds the cloud from the robot's depth",
     "observation.intrinsics.": "per-frame camera calibration; train with --policy.calibration_file so the "
-                               "checkpoint carries a fixed calibration",
+    "checkpoint carries a fixed calibration",
     "observation.extrinsics.": "per-frame camera calibration; train with --policy.calibration_file so the "
-                               "checkpoint carries a fixed calibration",
+    "checkpoint carries a fixed calibration",
 }
 
 
@@ -83,9 +83,11 @@ def served_robot_features(
         if source is None:
             hint = ""
             if key == keys.OBS_EE_POSE:
-                hint = (" (a robot sends its floats as 'observation.state': send the end-effector pose "
-                        "there and map it with --rename_map="
-                        "'{\"observation.state\": \"observation.ee_pose\"}')")
+                hint = (
+                    " (a robot sends its floats as 'observation.state': send the end-effector pose "
+                    "there and map it with --rename_map="
+                    '\'{"observation.state": "observation.ee_pose"}\')'
+                )
             problems.append(
                 f"{key!r}: expected {_describe(key, expected)}, found no such robot feature{hint}"
             )
@@ -98,7 +100,8 @@ def served_robot_features(
         used[source] = robot_features[source]
     if problems:
         raise RobotInputError(
-            f"the robot's features do not fit this {policy_type} checkpoint: " + "; ".join(problems)
+            f"the robot's features do not fit this {policy_type} checkpoint: "
+            + "; ".join(problems)
             + f". The robot declared: {_listing(robot_features)}"
             + (f" (renamed with {rename_map})" if rename_map else "")
         )

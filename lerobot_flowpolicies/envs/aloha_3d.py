@@ -28,10 +28,10 @@ from gymnasium import spaces  # noqa: E402
 
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
+from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
 from lerobot_flowpolicies.integration.keys import env_depth_key  # noqa: E402
 from lerobot_flowpolicies.spatial.rotations import canonical_quaternion, parent_pose  # noqa: E402
-from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 
 DT = 0.02  # 50 Hz control, as gym-aloha
 STATE_DIM = 14
@@ -52,7 +52,9 @@ ARMS = ("left", "right")
 
 
 def normalize_gripper_position(x):
-    return (x - PUPPET_GRIPPER_POSITION_CLOSE) / (PUPPET_GRIPPER_POSITION_OPEN - PUPPET_GRIPPER_POSITION_CLOSE)
+    return (x - PUPPET_GRIPPER_POSITION_CLOSE) / (
+        PUPPET_GRIPPER_POSITION_OPEN - PUPPET_GRIPPER_POSITION_CLOSE
+    )
 
 
 def unnormalize_gripper_position(x):
@@ -80,7 +82,8 @@ class Aloha3DEnv(gym.Env):
         image_width: int = 320,
         num_points: int = 1024,
         point_cloud_bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-            (-0.6, 0.0, 0.005), (0.6, 1.1, 0.8)
+            (-0.6, 0.0, 0.005),
+            (0.6, 1.1, 0.8),
         ),
         episode_length: int = 400,
         render_mode: str = "rgb_array",
@@ -171,11 +174,19 @@ class Aloha3DEnv(gym.Env):
         # ee frame = gripper_link composed with the inverse weld reference (= the mocap frame when
         # the weld is satisfied). Both scenes share the arm XML, so the joint scene uses the
         # ee scene's weld reference too and ee_pose means the same in both control modes.
-        ee_model = model if self.control == "ee" else mujoco.MjModel.from_xml_path(str(_assets_dir() / self.spec_.ee_xml))
+        ee_model = (
+            model
+            if self.control == "ee"
+            else mujoco.MjModel.from_xml_path(str(_assets_dir() / self.spec_.ee_xml))
+        )
         self._weld_rel = []  # (pos, quat) of gripper_link in the mocap frame
         for a in ARMS:
-            eq = next(i for i in range(ee_model.neq) if ee_model.eq_obj2id[i] == mujoco.mj_name2id(
-                ee_model, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{a}/gripper_link"))
+            eq = next(
+                i
+                for i in range(ee_model.neq)
+                if ee_model.eq_obj2id[i]
+                == mujoco.mj_name2id(ee_model, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{a}/gripper_link")
+            )
             self._weld_rel.append((ee_model.eq_data[eq, 3:6].copy(), ee_model.eq_data[eq, 6:10].copy()))
         # geom ids of the reward's contact pairs
         self._g_table = geom("table")
@@ -187,7 +198,10 @@ class Aloha3DEnv(gym.Env):
         else:
             self._g_peg, self._g_pin = geom("red_peg"), geom("pin")
             self._g_socket = {geom(f"socket-{i}") for i in range(1, 5)}
-            self._obj_joints = [model.joint("red_peg_joint").qposadr[0], model.joint("blue_socket_joint").qposadr[0]]
+            self._obj_joints = [
+                model.joint("red_peg_joint").qposadr[0],
+                model.joint("blue_socket_joint").qposadr[0],
+            ]
         self._rig = CameraRig(model, list(self.cameras), self.image_height, self.image_width)
 
     @property
@@ -213,9 +227,9 @@ class Aloha3DEnv(gym.Env):
     def qpos14(self) -> np.ndarray:
         """gym-aloha's ``agent_pos``: 6 arm joints + normalized finger position, per arm."""
         q = self._data.qpos
-        return np.concatenate([
-            q[:6], [normalize_gripper_position(q[6])], q[8:14], [normalize_gripper_position(q[14])]
-        ]).astype(np.float64)
+        return np.concatenate(
+            [q[:6], [normalize_gripper_position(q[6])], q[8:14], [normalize_gripper_position(q[14])]]
+        ).astype(np.float64)
 
     def ee_frame(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
         """World (xyz, quat wxyz) of arm ``arm``'s end-effector (mocap-equivalent) frame."""
@@ -281,7 +295,11 @@ class Aloha3DEnv(gym.Env):
         frames = self._rig.render(self._data, segmentation=self.segmentation)
         self.last_frames = frames
         obs, self.last_point_body_ids = camera_observation(
-            frames, self.cameras, self.num_points, self.bounds, self._rig.zfar,
+            frames,
+            self.cameras,
+            self.num_points,
+            self.bounds,
+            self._rig.zfar,
             self._model.geom_bodyid if self.segmentation else None,
         )
         obs["agent_pos"] = self.qpos14()
@@ -346,7 +364,9 @@ class Aloha3DEnv(gym.Env):
                 quat = a[3:7]
                 norm = np.linalg.norm(quat)
                 if not np.isfinite(norm) or norm < 1e-8:
-                    raise ValueError(f"aloha_3d ee action: arm {ARMS[arm]} quaternion {quat} is not a rotation")
+                    raise ValueError(
+                        f"aloha_3d ee action: arm {ARMS[arm]} quaternion {quat} is not a rotation"
+                    )
                 d.mocap_pos[arm] = a[:3]
                 d.mocap_quat[arm] = quat / norm
                 g = unnormalize_gripper_position(a[7])

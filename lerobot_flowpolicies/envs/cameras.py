@@ -35,7 +35,9 @@ class CameraFrame:
 
 def camera_intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
     f = (height / 2.0) / np.tan(np.deg2rad(fovy_deg) / 2.0)
-    return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]], dtype=np.float32)
+    return np.array(
+        [[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]], dtype=np.float32
+    )
 
 
 def camera_extrinsics(data: mujoco.MjData, camera_id: int) -> np.ndarray:
@@ -60,11 +62,15 @@ class CameraRig:
     _renderer: object | None = None
 
     def __post_init__(self):
-        missing = [c for c in self.camera_names if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
+        missing = [
+            c for c in self.camera_names if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0
+        ]
         if missing:
             available = [self.model.camera(i).name for i in range(self.model.ncam)]
             raise ValueError(f"cameras {missing} are not in this scene; available cameras: {available}")
-        self.camera_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.camera_names]
+        self.camera_ids = [
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.camera_names
+        ]
         gl = self.model.vis.global_
         gl.offwidth = max(gl.offwidth, self.width)
         gl.offheight = max(gl.offheight, self.height)
@@ -101,7 +107,9 @@ class CameraRig:
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
-    def render(self, data: mujoco.MjData, rgb: bool = True, depth: bool = True, segmentation: bool = False) -> dict[str, CameraFrame]:
+    def render(
+        self, data: mujoco.MjData, rgb: bool = True, depth: bool = True, segmentation: bool = False
+    ) -> dict[str, CameraFrame]:
         frames = {}
         r = self._renderer
         rd = self._plain_renderer() if depth or segmentation else None

@@ -91,7 +91,9 @@ class Env3DConfig(EnvConfig):
         from lerobot_flowpolicies.envs.processor_env3d import Env3DObservationStep
 
         return (
-            PolicyProcessorPipeline(steps=[Env3DObservationStep(cameras=list(self.cameras), depth_unit=self.depth_unit)]),
+            PolicyProcessorPipeline(
+                steps=[Env3DObservationStep(cameras=list(self.cameras), depth_unit=self.depth_unit)]
+            ),
             PolicyProcessorPipeline(steps=[]),
         )
 
@@ -139,13 +141,17 @@ class MetaWorld3DEnvConfig(Env3DConfig):
         from lerobot_flowpolicies.envs.tasks import expand_metaworld_tasks
 
         if self.task is None:
-            raise ValueError("metaworld_3d needs --env.task (a v3 task such as drawer-open-v3, or a difficulty group)")
+            raise ValueError(
+                "metaworld_3d needs --env.task (a v3 task such as drawer-open-v3, or a difficulty group)"
+            )
         tasks = expand_metaworld_tasks(self.task)
         out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
         for group in [s.strip() for s in self.task.split(",") if s.strip()]:
             names = expand_metaworld_tasks(group)
             out[group] = {
-                tid: self._vector_env([_SingleEnvFactory(self, name) for _ in range(n_envs)], n_envs, use_async_envs)
+                tid: self._vector_env(
+                    [_SingleEnvFactory(self, name) for _ in range(n_envs)], n_envs, use_async_envs
+                )
                 for tid, name in enumerate(names)
             }
         assert sum(len(v) for v in out.values()) == len(tasks)
@@ -197,12 +203,18 @@ class Aloha3DEnvConfig(Env3DConfig):
         self.task = aloha_task_spec(self.task).name
         check_video_frames(self.video_frames, "aloha_3d --env.video_frames")
         if self.control not in ALOHA_CONTROL_MODES:
-            raise ValueError(f"aloha_3d --env.control must be one of {ALOHA_CONTROL_MODES}, got {self.control!r}")
+            raise ValueError(
+                f"aloha_3d --env.control must be one of {ALOHA_CONTROL_MODES}, got {self.control!r}"
+            )
         unknown = [c for c in self.cameras if c not in ALOHA_CAMERAS]
         if unknown or not self.cameras:
-            raise ValueError(f"aloha_3d --env.cameras: unknown or empty {unknown or self.cameras}; choose from {ALOHA_CAMERAS}")
+            raise ValueError(
+                f"aloha_3d --env.cameras: unknown or empty {unknown or self.cameras}; choose from {ALOHA_CAMERAS}"
+            )
         if self.top_fovy is not None and not 0 < self.top_fovy < 180:
-            raise ValueError(f"aloha_3d --env.top_fovy: expected degrees in (0, 180) or null, got {self.top_fovy}")
+            raise ValueError(
+                f"aloha_3d --env.top_fovy: expected degrees in (0, 180) or null, got {self.top_fovy}"
+            )
         self.action_dim = 14 if self.control == "joint" else 16
         self._build_features()
 

@@ -39,7 +39,8 @@ class MetaWorld3DEnv(gym.Env):
         image_width: int = 128,
         num_points: int = 1024,
         point_cloud_bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-            (-0.55, 0.3, 0.005), (0.38, 0.97, 0.8)
+            (-0.55, 0.3, 0.005),
+            (0.38, 0.97, 0.8),
         ),
         episode_length: int = 200,
         render_mode: str = "rgb_array",
@@ -104,7 +105,10 @@ class MetaWorld3DEnv(gym.Env):
         env.seeded_rand_vec = True
         self._env = env
         self._rig = CameraRig(
-            env.model, list(self.cameras), self.image_height, self.image_width,
+            env.model,
+            list(self.cameras),
+            self.image_height,
+            self.image_width,
             flip_vertical={c: c in UPSIDE_DOWN_CAMERAS for c in self.cameras},
         )
 
@@ -133,7 +137,11 @@ class MetaWorld3DEnv(gym.Env):
         frames = self._rig.render(self._env.data, segmentation=self.segmentation)
         self.last_frames = frames
         obs, self.last_point_body_ids = camera_observation(
-            frames, self.cameras, self.num_points, self.bounds, self._rig.zfar,
+            frames,
+            self.cameras,
+            self.num_points,
+            self.bounds,
+            self._rig.zfar,
             self._env.model.geom_bodyid if self.segmentation else None,
         )
         obs["agent_pos"] = raw_obs[:STATE_DIM].astype(np.float64)
@@ -192,7 +200,10 @@ class MetaWorld3DEnv(gym.Env):
         if self._viz_rig is None:
             h, w = self.visualization_size
             self._viz_rig = CameraRig(
-                self._env.model, [self.cameras[0]], h, w,
+                self._env.model,
+                [self.cameras[0]],
+                h,
+                w,
                 flip_vertical={self.cameras[0]: self.cameras[0] in UPSIDE_DOWN_CAMERAS},
             )
         return self._viz_rig.render(self._env.data, depth=False)[self.cameras[0]].rgb

@@ -27,9 +27,14 @@ def camera_observation(
             for col, c in zip(colors, cameras, strict=True)
         ]
     cloud, mask = point_cloud_numpy(
-        [frames[c].depth for c in cameras], [frames[c].intrinsics for c in cameras],
-        [frames[c].extrinsics for c in cameras], num_points, colors=colors,
-        bounds_min=bounds[0], bounds_max=bounds[1], zfar=zfar,
+        [frames[c].depth for c in cameras],
+        [frames[c].intrinsics for c in cameras],
+        [frames[c].extrinsics for c in cameras],
+        num_points,
+        colors=colors,
+        bounds_min=bounds[0],
+        bounds_max=bounds[1],
+        zfar=zfar,
     )
     if not mask.any():  # the cloud would be num_points copies of one out-of-box point
         raise ValueError(

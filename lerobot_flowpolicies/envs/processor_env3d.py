@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
-
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
@@ -33,7 +32,9 @@ class Env3DObservationStep(ObservationProcessorStep):
         for cam in self.cameras:
             raw_key = env_observation_depth_key(cam)
             if raw_key not in out:
-                raise KeyError(f"env observation lacks {raw_key!r} (depth for camera {cam!r}); keys: {sorted(out)}")
+                raise KeyError(
+                    f"env observation lacks {raw_key!r} (depth for camera {cam!r}); keys: {sorted(out)}"
+                )
             depth = torch.as_tensor(out.pop(raw_key)).float()
             if depth.dim() == 3:  # unbatched (H, W, 1)
                 depth = depth[None]

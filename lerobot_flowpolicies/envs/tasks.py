@@ -19,7 +19,9 @@ class MetaWorldTaskTables:
 def metaworld_task_tables() -> MetaWorldTaskTables:
     """LeRobot's own `metaworld_config.json`, so our names and descriptions match its wrapper."""
     raw = json.loads(resources.files("lerobot.envs").joinpath("metaworld_config.json").read_text())
-    return MetaWorldTaskTables(raw["TASK_DESCRIPTIONS"], raw["DIFFICULTY_TO_TASKS"], raw["TASK_POLICY_MAPPING"])
+    return MetaWorldTaskTables(
+        raw["TASK_DESCRIPTIONS"], raw["DIFFICULTY_TO_TASKS"], raw["TASK_POLICY_MAPPING"]
+    )
 
 
 def expand_metaworld_tasks(spec: str) -> list[str]:

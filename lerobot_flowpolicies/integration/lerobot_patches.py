@@ -34,7 +34,11 @@ def _query_hf_dataset_by_column(self, query_indices: dict[str, list[int]]) -> di
     for key, q_idx in query_indices.items():
         if key in self._meta.video_keys:
             continue
-        relative = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
+        relative = (
+            q_idx
+            if self._absolute_to_relative_idx is None
+            else [self._absolute_to_relative_idx[i] for i in q_idx]
+        )
         cached = cache.get(key)
         if cached is None or cached[0] is not self.hf_dataset:
             cached = cache[key] = (self.hf_dataset, self.hf_dataset.select_columns([key]))
@@ -144,8 +148,10 @@ def install_resume_rng_patch() -> bool:
 
     if _ORIGINAL_CYCLE is None:
         _ORIGINAL_LOAD_RNG_STATE, _ORIGINAL_CYCLE = random_utils.load_rng_state, utils.cycle
-    replacements = {"load_rng_state": (_ORIGINAL_LOAD_RNG_STATE, _load_rng_state_and_keep),
-                    "cycle": (_ORIGINAL_CYCLE, _cycle_keeping_resumed_rng)}
+    replacements = {
+        "load_rng_state": (_ORIGINAL_LOAD_RNG_STATE, _load_rng_state_and_keep),
+        "cycle": (_ORIGINAL_CYCLE, _cycle_keeping_resumed_rng),
+    }
     for name, module in list(sys.modules.items()):
         if module is None or not (name == "__main__" or name.startswith("lerobot.")):
             continue
@@ -171,7 +177,9 @@ def _resolve_delta_timestamps_for_history_keys(cfg, ds_meta):
     history_keys = getattr(cfg, "observation_history_keys", None)
     if delta_timestamps is None or history_keys is None:
         return delta_timestamps
-    kept = {k: v for k, v in delta_timestamps.items() if not k.startswith("observation.") or k in history_keys}
+    kept = {
+        k: v for k, v in delta_timestamps.items() if not k.startswith("observation.") or k in history_keys
+    }
     return kept or None
 
 
@@ -218,5 +226,8 @@ def install_pandas_array_patch() -> bool:
 
     _flowpolicies_startup.fix_pandas_array_dtype(features)
     array_cls = features.PandasArrayExtensionArray
-    return (not isinstance(features.PandasArrayExtensionDtype._metadata, str) and hasattr(array_cls, "__arrow_array__")
-            and _flowpolicies_startup.concat_keeps_rows(array_cls))
+    return (
+        not isinstance(features.PandasArrayExtensionDtype._metadata, str)
+        and hasattr(array_cls, "__arrow_array__")
+        and _flowpolicies_startup.concat_keeps_rows(array_cls)
+    )

@@ -93,17 +93,21 @@ def checkpoint_mismatches(model: torch.nn.Module, model_file: str | Path) -> dic
     (tied weights) is stored once by `safetensors.torch.save_model`; any of its names counts.
     """
     with safe_open(str(model_file), framework="pt") as f:
-        stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+        stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (safe_open has no __iter__)
     expected = model.state_dict()
     aliases: dict[tuple, list[str]] = {}
     for name, t in expected.items():
         if t.device.type != "meta" and t.numel():
-            aliases.setdefault((t.untyped_storage().data_ptr(), t.storage_offset(), t.shape, t.stride()), []).append(name)
+            aliases.setdefault(
+                (t.untyped_storage().data_ptr(), t.storage_offset(), t.shape, t.stride()), []
+            ).append(name)
     alias_of = {n: names for names in aliases.values() for n in names}
     missing = [k for k in expected if k not in stored and not any(a in stored for a in alias_of.get(k, ()))]
     unexpected = [k for k in stored if k not in expected]
     shapes = [
-        (k, stored[k], tuple(expected[k].shape)) for k in expected if k in stored and stored[k] != tuple(expected[k].shape)
+        (k, stored[k], tuple(expected[k].shape))
+        for k in expected
+        if k in stored and stored[k] != tuple(expected[k].shape)
     ]
     return {"missing": missing, "unexpected": unexpected, "shape": shapes}
 
@@ -115,7 +119,9 @@ def check_checkpoint_matches(model: torch.nn.Module, model_file: str | Path, pol
         return
     lines = [f"{model_file} does not match the {policy_type!r} model built from its config.json:"]
     if found["missing"]:
-        lines.append(f"  {len(found['missing'])} missing key(s) (in the model, not in the file): {_listing(found['missing'])}")
+        lines.append(
+            f"  {len(found['missing'])} missing key(s) (in the model, not in the file): {_listing(found['missing'])}"
+        )
     if found["unexpected"]:
         lines.append(
             f"  {len(found['unexpected'])} unexpected key(s) (in the file, not in the model): {_listing(found['unexpected'])}"
@@ -137,8 +143,18 @@ def check_checkpoint_matches(model: torch.nn.Module, model_file: str | Path, pol
 TRAIN_SCRIPT_NAMES = ("lerobot-train", "lerobot_train.py", "lerobot_train")
 # Top-level fields a rerun should not copy: per-run paths/names, and what validate() fills in from
 # the policy presets (optimizer, scheduler) or from --config_path (checkpoint_path).
-_RUN_FIELDS = {"policy", "reward_model", "dataset", "env", "output_dir", "job_name", "resume", "checkpoint_path",
-               "optimizer", "scheduler"}
+_RUN_FIELDS = {
+    "policy",
+    "reward_model",
+    "dataset",
+    "env",
+    "output_dir",
+    "job_name",
+    "resume",
+    "checkpoint_path",
+    "optimizer",
+    "scheduler",
+}
 # Policy fields make_policy fills from the dataset.
 _FILLED_POLICY_FIELDS = {"input_features", "output_features", "pretrained_path"}
 # Env fields its __post_init__ derives from the others.
@@ -173,7 +189,9 @@ def _override_args(prefix: str, obj: Any, default: Any, skip: set[str] = frozens
         base = getattr(default, f.name, dataclasses.MISSING) if default is not None else dataclasses.MISSING
         name = f"{prefix}{f.name}"
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            if isinstance(value, draccus.ChoiceRegistry) and (base is dataclasses.MISSING or type(base) is not type(value)):
+            if isinstance(value, draccus.ChoiceRegistry) and (
+                base is dataclasses.MISSING or type(base) is not type(value)
+            ):
                 args.append(f"--{name}.type={type(value).get_choice_name(type(value))}")
                 base = _default_of(value)
             elif base is dataclasses.MISSING or base is None:
@@ -196,7 +214,9 @@ def reconstruct_train_args(cfg: TrainPipelineConfig) -> list[str]:
     from lerobot.configs.train import TrainPipelineConfig
 
     args = [f"--dataset.repo_id={cfg.dataset.repo_id}"]
-    args += _override_args("dataset.", cfg.dataset, DatasetConfig(repo_id=cfg.dataset.repo_id), skip={"repo_id"})
+    args += _override_args(
+        "dataset.", cfg.dataset, DatasetConfig(repo_id=cfg.dataset.repo_id), skip={"repo_id"}
+    )
     if cfg.env is not None:
         args += _env_args(cfg.env)
     policy = cfg.policy
@@ -209,7 +229,9 @@ def reconstruct_train_args(cfg: TrainPipelineConfig) -> list[str]:
     return args
 
 
-def training_command(cfg: TrainPipelineConfig | None, argv: list[str] | None = None) -> tuple[str | None, str]:
+def training_command(
+    cfg: TrainPipelineConfig | None, argv: list[str] | None = None
+) -> tuple[str | None, str]:
     """The `lerobot-train` command line behind a push, and where it came from.
 
     Inside `lerobot-train` (console script, ``python -m lerobot.scripts.lerobot_train`` or
@@ -279,8 +301,12 @@ class FlowPolicyPretrained:
     ) -> ModelCard:
         """LeRobot's card (metadata validated by the Hub), with our section under the title and the paper's BibTeX."""
         tags = sorted(set(tags or []) | {"lerobot-flowpolicies", "3d", f"arxiv:{self.paper.arxiv_id}"})
-        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
-        card.text = _insert_after_title(card.text, self._card_section(dataset_repo_id, model_type, cfg, dataset_meta))
+        card = super().generate_model_card(
+            dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta
+        )
+        card.text = _insert_after_title(
+            card.text, self._card_section(dataset_repo_id, model_type, cfg, dataset_meta)
+        )
         card.text += f"\nThe method:\n\n```bibtex\n{self.paper.bibtex()}\n```\n"
         return card
 

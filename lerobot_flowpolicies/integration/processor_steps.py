@@ -14,14 +14,6 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from lerobot_flowpolicies.spatial import geometry
-from lerobot_flowpolicies.spatial.calibration import (
-    CalibrationError,
-    parse_calibration,
-    resolve_fixed_calibration,
-    validate_extrinsics,
-    validate_intrinsics,
-)
 from lerobot_flowpolicies.integration.keys import (
     DEPTH_UNIT_SCALE,
     OBS_POINT_CLOUD,
@@ -29,6 +21,14 @@ from lerobot_flowpolicies.integration.keys import (
     extrinsics_key,
     intrinsics_key,
     rgb_key,
+)
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.spatial.calibration import (
+    CalibrationError,
+    parse_calibration,
+    resolve_fixed_calibration,
+    validate_extrinsics,
+    validate_intrinsics,
 )
 
 # No workspace of a table-top robot is farther than this from its camera.
@@ -66,7 +66,9 @@ class DepthToMetresStep(ObservationProcessorStep):
 
     def __post_init__(self):
         if self.depth_unit not in DEPTH_UNIT_SCALE:
-            raise DepthInputError(f"depth_unit must be one of {sorted(DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
+            raise DepthInputError(
+                f"depth_unit must be one of {sorted(DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}"
+            )
 
     def observation(self, observation):
         out = dict(observation)
@@ -112,7 +114,9 @@ def check_depth_metres(
         )
     if (depth < 0).any():
         scale = DEPTH_UNIT_SCALE[unit]
-        raise DepthInputError(f"{key}: depth must be >= 0, found minimum {float(depth.min()) / scale:.4g} {unit}")
+        raise DepthInputError(
+            f"{key}: depth must be >= 0, found minimum {float(depth.min()) / scale:.4g} {unit}"
+        )
     _check_some_depth_per_map(depth, key)
     valid = depth[depth > 0]
     measurable = valid[valid >= min_depth_m]
@@ -250,8 +254,14 @@ class PointCloudFromDepthStep(ObservationProcessorStep):
                     )
                 colors.append(rgb.permute(0, 2, 3, 1))
         cloud, mask = geometry.build_point_cloud(
-            depths, ks, exts, self.num_points, colors=colors if self.use_rgb else None,
-            bounds_min=self.bounds_min, bounds_max=self.bounds_max, sampling=self.sampling,
+            depths,
+            ks,
+            exts,
+            self.num_points,
+            colors=colors if self.use_rgb else None,
+            bounds_min=self.bounds_min,
+            bounds_max=self.bounds_max,
+            sampling=self.sampling,
         )
         counts = mask.sum(dim=1)
         if int(counts.min()) < self.min_points:
@@ -265,7 +275,10 @@ class PointCloudFromDepthStep(ObservationProcessorStep):
             logging.getLogger(__name__).warning(
                 "%s: expected %d points (num_points), found only %d inside the crop box from cameras %s; padding "
                 "repeats the first point (harmless for max-pooling; lower num_points or widen the bounds)",
-                OBS_POINT_CLOUD, self.num_points, int(counts.min()), self.cameras,
+                OBS_POINT_CLOUD,
+                self.num_points,
+                int(counts.min()),
+                self.cameras,
             )
         if not self.use_rgb:  # keep the (N, 6) layout of docs/usage.md; rgb channels are zero
             cloud = torch.cat([cloud, torch.zeros_like(cloud)], dim=-1)
@@ -282,9 +295,15 @@ class PointCloudFromDepthStep(ObservationProcessorStep):
 
     def get_config(self) -> dict[str, Any]:
         return {
-            "cameras": list(self.cameras), "num_points": self.num_points, "bounds_min": self.bounds_min,
-            "bounds_max": self.bounds_max, "use_rgb": self.use_rgb, "sampling": self.sampling,
-            "calibration": self.calibration, "calibration_file": self.calibration_file, "min_points": self.min_points,
+            "cameras": list(self.cameras),
+            "num_points": self.num_points,
+            "bounds_min": self.bounds_min,
+            "bounds_max": self.bounds_max,
+            "use_rgb": self.use_rgb,
+            "sampling": self.sampling,
+            "calibration": self.calibration,
+            "calibration_file": self.calibration_file,
+            "min_points": self.min_points,
         }
 
 

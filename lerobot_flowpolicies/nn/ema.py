@@ -24,8 +24,15 @@ class EMA(nn.Module):
     (decay ~0.99 at step 500) and only later becomes long-memory, which matters for short CPU runs.
     """
 
-    def __init__(self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, min_decay: float = 0.0,
-                 max_decay: float = 0.9999, update_after_step: int = 0):
+    def __init__(
+        self,
+        model: nn.Module,
+        power: float = 0.75,
+        inv_gamma: float = 1.0,
+        min_decay: float = 0.0,
+        max_decay: float = 0.9999,
+        update_after_step: int = 0,
+    ):
         super().__init__()
         self.averaged = copy.deepcopy(model).requires_grad_(False).eval()
         self.power, self.inv_gamma, self.min_decay, self.max_decay = power, inv_gamma, min_decay, max_decay

@@ -67,7 +67,9 @@ class _TorchvisionResNetStages(nn.Module):
         if state_dict is not None:
             missing, unexpected = net.load_state_dict(state_dict, strict=False)
             if len(missing) > 2:  # only the classifier may be absent
-                raise BackboneWeightsError(f"{pretrained_weights}: weights do not match {name}; missing {missing[:5]}...")
+                raise BackboneWeightsError(
+                    f"{pretrained_weights}: weights do not match {name}; missing {missing[:5]}..."
+                )
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.stages = nn.ModuleList([net.layer1, net.layer2, net.layer3, net.layer4][:num_stages])
         self.channels = [
@@ -102,11 +104,15 @@ class _ClipBottleneck(nn.Module):
         self.relu3 = nn.ReLU(inplace=True)
         self.downsample = None
         if stride > 1 or inplanes != planes * 4:
-            self.downsample = nn.Sequential(OrderedDict([
-                ("-1", nn.AvgPool2d(stride)),
-                ("0", nn.Conv2d(inplanes, planes * 4, 1, stride=1, bias=False)),
-                ("1", nn.BatchNorm2d(planes * 4)),
-            ]))
+            self.downsample = nn.Sequential(
+                OrderedDict(
+                    [
+                        ("-1", nn.AvgPool2d(stride)),
+                        ("0", nn.Conv2d(inplanes, planes * 4, 1, stride=1, bias=False)),
+                        ("1", nn.BatchNorm2d(planes * 4)),
+                    ]
+                )
+            )
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)

@@ -37,14 +37,22 @@ class PointNetEncoder(nn.Module):
     ):
         super().__init__()
         if in_channels < 1 or not hidden_dims:
-            raise ValueError(f"PointNetEncoder needs in_channels >= 1 and hidden dims, got {in_channels}, {hidden_dims}")
+            raise ValueError(
+                f"PointNetEncoder needs in_channels >= 1 and hidden dims, got {in_channels}, {hidden_dims}"
+            )
         layers: list[nn.Module] = []
         prev = in_channels
         for width in hidden_dims:
-            layers += [nn.Linear(prev, width), nn.LayerNorm(width) if use_layernorm else nn.Identity(), nn.ReLU()]
+            layers += [
+                nn.Linear(prev, width),
+                nn.LayerNorm(width) if use_layernorm else nn.Identity(),
+                nn.ReLU(),
+            ]
             prev = width
         self.mlp = nn.Sequential(*layers)
-        self.projection = nn.Sequential(nn.Linear(prev, out_dim), nn.LayerNorm(out_dim) if final_norm else nn.Identity())
+        self.projection = nn.Sequential(
+            nn.Linear(prev, out_dim), nn.LayerNorm(out_dim) if final_norm else nn.Identity()
+        )
         self.in_channels = in_channels
         self.local_dim = prev
         self.out_dim = out_dim

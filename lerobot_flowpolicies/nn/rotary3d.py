@@ -49,7 +49,9 @@ class RotaryPositionEncoding3D(nn.Module):
         axis = torch.cat([torch.full((c,), a, dtype=torch.long) for a, c in enumerate(counts)])
         # per axis max_frequency * base^(-j/n): 1 rad/m at the top is the authors' (a 1 cm offset turns a
         # pair by 0.01 rad); a higher top frequency lets attention tell apart points a few cm apart
-        freq = torch.cat([max_frequency * base ** (-torch.arange(c, dtype=torch.float32) / max(c, 1)) for c in counts])
+        freq = torch.cat(
+            [max_frequency * base ** (-torch.arange(c, dtype=torch.float32) / max(c, 1)) for c in counts]
+        )
         # channel indices of the two members of each pair (within-head, adjacent)
         head = torch.arange(n_pairs) // pairs_per_head
         local = torch.arange(n_pairs) % pairs_per_head
@@ -135,7 +137,11 @@ class RotaryMultiheadAttention(nn.Module):
             k, v = self._heads(rotary.rotate(k, key_code) if rotate else k), self._heads(v)
         else:
             q = self.q_proj(query)
-            k, v = key if isinstance(key, tuple) else self.project_keys(key, value, rotary if rotate else None, key_code)
+            k, v = (
+                key
+                if isinstance(key, tuple)
+                else self.project_keys(key, value, rotary if rotate else None, key_code)
+            )
         if rotate:
             q = rotary.rotate(q, query_code)
         b, n_q, d = q.shape
@@ -146,12 +152,18 @@ class RotaryMultiheadAttention(nn.Module):
             mask = (~key_padding_mask)[:, None, None, :]
         if return_scores:
             return torch.einsum("bhqd,bhkd->bhqk", q, k) / math.sqrt(d // h)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.out_proj(out.transpose(1, 2).reshape(b, n_q, d))
 
-
-    def project_keys(self, key: Tensor, value: Tensor, rotary: RotaryPositionEncoding3D | None = None,
-                     key_code: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+    def project_keys(
+        self,
+        key: Tensor,
+        value: Tensor,
+        rotary: RotaryPositionEncoding3D | None = None,
+        key_code: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """Rotated keys and values in head layout (B, heads, S, head_dim): reusable while the context is fixed."""
         if self.fuse_projections and key is value:
             k, v = self._projections(key, (self.k_proj, self.v_proj))
@@ -176,24 +188,47 @@ class RotaryMultiheadAttention(nn.Module):
 class RotaryAttentionLayer(nn.Module):
     """Post-norm attention + feed-forward block with optional AdaLN and 3D rotary positions."""
 
-    def __init__(self, d_model: int, num_heads: int, dim_ff: int, dropout: float = 0.1,
-                 use_adaln: bool = True, is_self: bool = False, attention_dropout: float | None = None):
+    def __init__(
+        self,
+        d_model: int,
+        num_heads: int,
+        dim_ff: int,
+        dropout: float = 0.1,
+        use_adaln: bool = True,
+        is_self: bool = False,
+        attention_dropout: float | None = None,
+    ):
         """``attention_dropout`` (None: ``dropout``) drops attention weights; on CPU any value > 0 sends
         attention to PyTorch's unfused kernel, several times slower than the fused one."""
         super().__init__()
         self.is_self = is_self
-        self.attn = RotaryMultiheadAttention(d_model, num_heads, dropout if attention_dropout is None else attention_dropout)
+        self.attn = RotaryMultiheadAttention(
+            d_model, num_heads, dropout if attention_dropout is None else attention_dropout
+        )
         self.attn_dropout = nn.Dropout(dropout)
         self.attn_norm = nn.LayerNorm(d_model)
         self.attn_adaln = AdaLN(d_model) if use_adaln else None
         self.ffn = nn.Sequential(
-            nn.Linear(d_model, dim_ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(dim_ff, d_model), nn.Dropout(dropout)
+            nn.Linear(d_model, dim_ff),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.Linear(dim_ff, d_model),
+            nn.Dropout(dropout),
         )
         self.ffn_norm = nn.LayerNorm(d_model)
         self.ffn_adaln = AdaLN(d_model) if use_adaln else None
 
-    def forward(self, x, context, rotary, x_code, context_code, context_padding_mask=None, cond=None,
-                num_outputs: int | None = None):
+    def forward(
+        self,
+        x,
+        context,
+        rotary,
+        x_code,
+        context_code,
+        context_padding_mask=None,
+        cond=None,
+        num_outputs: int | None = None,
+    ):
         """``context`` may be this layer's precomputed ``(k, v)`` (cross-attention only); a self-attention
         layer given ``num_outputs`` returns only the first that many tokens (all still serve as keys)."""
         q = x if self.attn_adaln is None or cond is None else self.attn_adaln(x, cond)
@@ -201,10 +236,18 @@ class RotaryAttentionLayer(nn.Module):
             # only the kept tokens query; all of them stay keys
             query, query_code = q, x_code
             if num_outputs is not None:
-                x, query, query_code = x[:, :num_outputs], q[:, :num_outputs], tuple(c[:, :num_outputs] for c in x_code)
-            attended = self.attn(query, q, q, rotary, query_code, x_code, key_padding_mask=context_padding_mask)
+                x, query, query_code = (
+                    x[:, :num_outputs],
+                    q[:, :num_outputs],
+                    tuple(c[:, :num_outputs] for c in x_code),
+                )
+            attended = self.attn(
+                query, q, q, rotary, query_code, x_code, key_padding_mask=context_padding_mask
+            )
         else:  # the authors modulate only the queries in cross-attention
-            attended = self.attn(q, context, context, rotary, x_code, context_code, key_padding_mask=context_padding_mask)
+            attended = self.attn(
+                q, context, context, rotary, x_code, context_code, key_padding_mask=context_padding_mask
+            )
         x = self.attn_norm(x + self.attn_dropout(attended))
         h = x if self.ffn_adaln is None or cond is None else self.ffn_adaln(x, cond)
         return self.ffn_norm(h + self.ffn(h))
@@ -213,18 +256,29 @@ class RotaryAttentionLayer(nn.Module):
 class RotaryTransformer(nn.Module):
     """A stack of :class:`RotaryAttentionLayer` (self-attention when ``is_self``, else cross-attention)."""
 
-    def __init__(self, num_layers: int, d_model: int, num_heads: int, dim_ff: int | None = None,
-                 dropout: float = 0.1, use_adaln: bool = True, is_self: bool = False,
-                 attention_dropout: float | None = None):
+    def __init__(
+        self,
+        num_layers: int,
+        d_model: int,
+        num_heads: int,
+        dim_ff: int | None = None,
+        dropout: float = 0.1,
+        use_adaln: bool = True,
+        is_self: bool = False,
+        attention_dropout: float | None = None,
+    ):
         super().__init__()
         self.is_self = is_self
         self.layers = nn.ModuleList(
-            RotaryAttentionLayer(d_model, num_heads, dim_ff or d_model, dropout, use_adaln, is_self, attention_dropout)
+            RotaryAttentionLayer(
+                d_model, num_heads, dim_ff or d_model, dropout, use_adaln, is_self, attention_dropout
+            )
             for _ in range(num_layers)
         )
 
-    def precompute_context(self, context: Tensor, rotary: RotaryPositionEncoding3D,
-                           context_code: tuple[Tensor, Tensor]) -> list[tuple[Tensor, Tensor]]:
+    def precompute_context(
+        self, context: Tensor, rotary: RotaryPositionEncoding3D, context_code: tuple[Tensor, Tensor]
+    ) -> list[tuple[Tensor, Tensor]]:
         """Every cross-attention layer's keys/values of a fixed context, for ``forward(context_kv=...)``.
 
         Why: the scene does not change across the denoising steps of one chunk, so its key/value
@@ -235,8 +289,18 @@ class RotaryTransformer(nn.Module):
             raise ValueError("precompute_context is for cross-attention stacks (is_self=False)")
         return [layer.attn.project_keys(context, context, rotary, context_code) for layer in self.layers]
 
-    def forward(self, x, rotary, x_code, context=None, context_code=None, padding_mask=None, cond=None,
-                context_kv: list[tuple[Tensor, Tensor]] | None = None, num_outputs: int | None = None):
+    def forward(
+        self,
+        x,
+        rotary,
+        x_code,
+        context=None,
+        context_code=None,
+        padding_mask=None,
+        cond=None,
+        context_kv: list[tuple[Tensor, Tensor]] | None = None,
+        num_outputs: int | None = None,
+    ):
         """``padding_mask`` masks the keys: the context tokens (cross) or x's own tokens (self).
 
         ``num_outputs`` (self-attention): return only the first that many tokens; the last layer then
@@ -247,6 +311,14 @@ class RotaryTransformer(nn.Module):
             raise ValueError("num_outputs is for self-attention stacks (is_self=True)")
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = layer(x, context if context_kv is None else context_kv[i], rotary, x_code, context_code,
-                      padding_mask, cond, num_outputs if i == last else None)
+            x = layer(
+                x,
+                context if context_kv is None else context_kv[i],
+                rotary,
+                x_code,
+                context_code,
+                padding_mask,
+                cond,
+                num_outputs if i == last else None,
+            )
         return x

@@ -19,7 +19,9 @@ class SinusoidalPosEmb(nn.Module):
 
     def forward(self, t: Tensor) -> Tensor:
         half = self.dim // 2
-        freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000) / (half - 1)))
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000) / (half - 1))
+        )
         args = t.float()[:, None] * freqs[None]
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
@@ -105,7 +107,7 @@ class ConditionalUnet1d(nn.Module):
         )
         self.up = nn.ModuleList()
         rev = list(reversed(down_dims))
-        for i, (d_out, d_in) in enumerate(zip(rev[1:], rev[:-1], strict=True)):
+        for d_out, d_in in zip(rev[1:], rev[:-1], strict=True):
             self.up.append(
                 nn.ModuleList(
                     [
@@ -116,7 +118,8 @@ class ConditionalUnet1d(nn.Module):
                 )
             )
         self.final = nn.Sequential(
-            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], input_dim, 1)
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+            nn.Conv1d(down_dims[0], input_dim, 1),
         )
         self.downsample_factor = 2 ** (len(down_dims) - 1)
 
@@ -149,8 +152,11 @@ class ConditionalUnet1d(nn.Module):
 
     def _residual_blocks(self) -> list[ConditionalResidualBlock1d]:
         """Every residual block in the order ``forward`` runs them."""
-        return [*(r for res1, res2, _ in self.down for r in (res1, res2)), *self.mid,
-                *(r for res1, res2, _ in self.up for r in (res1, res2))]
+        return [
+            *(r for res1, res2, _ in self.down for r in (res1, res2)),
+            *self.mid,
+            *(r for res1, res2, _ in self.up for r in (res1, res2)),
+        ]
 
     def _films(self, cond: Tensor) -> list[Tensor]:
         """``[block.film(cond) for block in self._residual_blocks()]`` as one Mish and one GEMM."""

@@ -46,7 +46,9 @@ def validate_intrinsics(k, where: str) -> np.ndarray:
             f"{where}: intrinsics must be finite, found {int((~np.isfinite(k)).sum())} NaN/inf values"
         )
     if (k[..., 0, 0] <= 0).any() or (k[..., 1, 1] <= 0).any():
-        raise CalibrationError(f"{where}: focal lengths fx, fy must be > 0, got {k[..., 0, 0]}, {k[..., 1, 1]}")
+        raise CalibrationError(
+            f"{where}: focal lengths fx, fy must be > 0, got {k[..., 0, 0]}, {k[..., 1, 1]}"
+        )
     return k
 
 
@@ -59,7 +61,9 @@ def validate_extrinsics(t, where: str) -> np.ndarray:
             f"{where}: world_from_camera must be finite, found {int((~np.isfinite(t)).sum())} NaN/inf values"
         )
     if not np.allclose(t[..., 3, :], [0, 0, 0, 1], atol=1e-4):
-        raise CalibrationError(f"{where}: world_from_camera last row must be [0, 0, 0, 1], got {t[..., 3, :]}")
+        raise CalibrationError(
+            f"{where}: world_from_camera last row must be [0, 0, 0, 1], got {t[..., 3, :]}"
+        )
     rot = t[..., :3, :3]
     gram = np.einsum("...ji,...jk->...ik", rot, rot)
     if not np.allclose(gram, np.eye(3), atol=1e-3):
@@ -84,9 +88,13 @@ def load_calibration_file(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
 
 def parse_calibration(raw: dict, where: str = "calibration") -> dict[str, dict[str, np.ndarray]]:
     if not isinstance(raw, dict):
-        raise CalibrationError(f"{where}: expected a JSON object with a 'cameras' mapping, found {type(raw).__name__}")
+        raise CalibrationError(
+            f"{where}: expected a JSON object with a 'cameras' mapping, found {type(raw).__name__}"
+        )
     if raw.get("convention", "opencv") != "opencv":
-        raise CalibrationError(f"{where}: only the 'opencv' convention is supported, got {raw.get('convention')!r}")
+        raise CalibrationError(
+            f"{where}: only the 'opencv' convention is supported, got {raw.get('convention')!r}"
+        )
     cams = raw.get("cameras")
     if not isinstance(cams, dict) or not cams:
         found = "{}" if isinstance(cams, dict) else f"{type(cams).__name__} (top-level keys {sorted(raw)})"
@@ -128,15 +136,24 @@ def resolve_fixed_calibration(calibration: dict | None, calibration_file: str | 
     log = logging.getLogger(__name__)
     if calibration_file and Path(calibration_file).is_file():
         resolved = calibration_to_json(load_calibration_file(calibration_file))
-        if calibration is not None and calibration_to_json(parse_calibration(calibration, "inline calibration")) != resolved:
-            log.warning("calibration file %s differs from the calibration saved in the policy config; using the file",
-                        calibration_file)
+        if (
+            calibration is not None
+            and calibration_to_json(parse_calibration(calibration, "inline calibration")) != resolved
+        ):
+            log.warning(
+                "calibration file %s differs from the calibration saved in the policy config; using the file",
+                calibration_file,
+            )
         return resolved
     if calibration is not None:
-        where = "the policy config's 'calibration'" + (f" (saved copy of {calibration_file})" if calibration_file else "")
+        where = "the policy config's 'calibration'" + (
+            f" (saved copy of {calibration_file})" if calibration_file else ""
+        )
         resolved = calibration_to_json(parse_calibration(calibration, where=where))
         if calibration_file:
-            log.info("calibration file %s not found; using the copy saved in the policy config", calibration_file)
+            log.info(
+                "calibration file %s not found; using the copy saved in the policy config", calibration_file
+            )
         return resolved
     if calibration_file:
         raise CalibrationError(

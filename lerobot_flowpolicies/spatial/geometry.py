@@ -58,7 +58,10 @@ def transform_points(points: Tensor, transform: Tensor) -> Tensor:
 
 
 def depth_to_world_points(
-    depth: Tensor, intrinsics: Tensor, extrinsics: Tensor, zfar: float | Tensor | None = None,
+    depth: Tensor,
+    intrinsics: Tensor,
+    extrinsics: Tensor,
+    zfar: float | Tensor | None = None,
     min_depth: float = 1e-6,
 ) -> tuple[Tensor, Tensor]:
     """World-frame points (..., H*W, 3) and a validity mask (..., H*W) for a batch of depth images.
@@ -123,7 +126,9 @@ def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tu
     return uv_h[..., :2], z
 
 
-def crop_mask(points: Tensor, bounds_min: Sequence[float] | Tensor, bounds_max: Sequence[float] | Tensor) -> Tensor:
+def crop_mask(
+    points: Tensor, bounds_min: Sequence[float] | Tensor, bounds_max: Sequence[float] | Tensor
+) -> Tensor:
     """True where a point lies inside the axis-aligned workspace box (inclusive)."""
     lo = _as_tensor(bounds_min, dtype=points.dtype, device=points.device)
     hi = _as_tensor(bounds_max, dtype=points.dtype, device=points.device)
@@ -154,7 +159,11 @@ def farthest_point_sampling(
     # Compact valid points to the front (stable order) so the loop only touches real points.
     order = torch.sort((~valid).to(torch.int8), dim=1, stable=True).indices[:, : int(n_valid.max())]
     compact_valid = torch.gather(valid, 1, order)
-    coords = torch.gather(points[..., :3].float(), 1, order[..., None].expand(-1, -1, 3)).transpose(1, 2).contiguous()
+    coords = (
+        torch.gather(points[..., :3].float(), 1, order[..., None].expand(-1, -1, 3))
+        .transpose(1, 2)
+        .contiguous()
+    )
     local = _fps_loop(coords, compact_valid, num_samples)
     indices = torch.gather(order, 1, local)
     indices = torch.where(sample_mask, indices, indices[:, :1].expand_as(indices))
@@ -189,7 +198,9 @@ def _fps_loop_torch(coords: Tensor, valid: Tensor, num_samples: int) -> Tensor:
     device = coords.device
     batch_idx = torch.arange(batch, device=device)
     indices = torch.zeros(batch, num_samples, dtype=torch.long, device=device)
-    min_dist = torch.where(valid, torch.tensor(float("inf"), device=device), torch.tensor(-1.0, device=device))
+    min_dist = torch.where(
+        valid, torch.tensor(float("inf"), device=device), torch.tensor(-1.0, device=device)
+    )
     diff = torch.empty(batch, num_points, device=device)
     dist = torch.empty(batch, num_points, device=device)
     current = torch.zeros(batch, dtype=torch.long, device=device)
@@ -302,7 +313,12 @@ def random_sampling(
     batch, num_points, _ = points.shape
     if valid is None:
         valid = torch.ones(batch, num_points, dtype=torch.bool, device=points.device)
-    scores = torch.rand(batch, num_points, generator=generator, device=points.device if generator is None else generator.device)
+    scores = torch.rand(
+        batch,
+        num_points,
+        generator=generator,
+        device=points.device if generator is None else generator.device,
+    )
     scores = torch.where(valid, scores.to(points.device), torch.full_like(scores.to(points.device), -1.0))
     order = torch.argsort(scores, dim=1, descending=True)
     if num_points < num_samples:
@@ -349,7 +365,7 @@ def build_point_cloud(
     RGB (B, H, W, 3) in [0, 1]. Returns (B, num_points, 3 or 6) and a (B, num_points) mask of real
     points (padding rule of :func:`farthest_point_sampling`).
     """
-    if isinstance(depths, Tensor) or isinstance(depths, np.ndarray):
+    if isinstance(depths, (Tensor, np.ndarray)):
         depths, intrinsics, extrinsics = [depths], [intrinsics], [extrinsics]
         colors = None if colors is None else [colors]
     all_pts, all_valid = [], []
@@ -404,10 +420,21 @@ def point_cloud_numpy(
     sampling: str = "fps",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Numpy entry point for envs: unbatched cameras in, (num_points, 3|6) float32 + mask out."""
-    to_b = lambda arrs: None if arrs is None else [torch.as_tensor(np.asarray(a, dtype=np.float32))[None] for a in arrs]  # noqa: E731
+
+    def to_b(arrs):
+        if arrs is None:
+            return None
+        return [torch.as_tensor(np.asarray(a, dtype=np.float32))[None] for a in arrs]
+
     pts, mask = build_point_cloud(
-        to_b(depths), to_b(intrinsics), to_b(extrinsics), num_points, colors=to_b(colors),
-        bounds_min=bounds_min, bounds_max=bounds_max, zfar=zfar, sampling=sampling,
+        to_b(depths),
+        to_b(intrinsics),
+        to_b(extrinsics),
+        num_points,
+        colors=to_b(colors),
+        bounds_min=bounds_min,
+        bounds_max=bounds_max,
+        zfar=zfar,
+        sampling=sampling,
     )
     return pts[0].numpy().astype(np.float32), mask[0].numpy()
-

@@ -32,9 +32,14 @@ def step_time(task: str, steps: int) -> dict:
 
     ours = aloha_3d_step_ms(task, steps, warmup=5, height=240, width=320, num_points=1024, camera="top")
     stock = stock_aloha_step_ms(task, steps, warmup=5)
-    return {"task": task, "steps": steps, "stock_aloha_step_ms": stock, "aloha_3d": ours,
-            "speedup": stock / ours["step_ms"],
-            "ours_emits": "240x320 top RGB + depth + calibration + 1024-point cloud"}
+    return {
+        "task": task,
+        "steps": steps,
+        "stock_aloha_step_ms": stock,
+        "aloha_3d": ours,
+        "speedup": stock / ours["step_ms"],
+        "ours_emits": "240x320 top RGB + depth + calibration + 1024-point cloud",
+    }
 
 
 def protocol_config(control: str, workers: int):
@@ -64,12 +69,20 @@ def record_dataset(task: str, control: str, workers: int, flow_episodes: int) ->
     loaded = LeRobotDataset(ds.repo_id, root=ds.root)
     sample = loaded[len(loaded) // 2]
     return {
-        "task": task, "control": control, "repo_id": ds.repo_id, "root": str(ds.root),
-        "command": ds.record_command, "record_wall_s": ds.record_wall_s, "episodes": loaded.num_episodes,
+        "task": task,
+        "control": control,
+        "repo_id": ds.repo_id,
+        "root": str(ds.root),
+        "command": ds.record_command,
+        "record_wall_s": ds.record_wall_s,
+        "episodes": loaded.num_episodes,
         "frames": loaded.num_frames,
-        "frames_per_s": meta["frames_per_s"], "num_workers": meta.get("num_workers", workers),
-        "recorder_acceptance": meta["acceptance_rate"], "load_average_at_start": load_before,
-        "action_dim": int(sample["action"].shape[-1]), "features": sorted(loaded.meta.features),
+        "frames_per_s": meta["frames_per_s"],
+        "num_workers": meta.get("num_workers", workers),
+        "recorder_acceptance": meta["acceptance_rate"],
+        "load_average_at_start": load_before,
+        "action_dim": int(sample["action"].shape[-1]),
+        "features": sorted(loaded.meta.features),
         **flow_label_accuracy(ds.root, ds.repo_id, flow_episodes),
     }
 
@@ -86,18 +99,42 @@ def lerobot_check(recording: dict, out_dir: Path) -> dict:
 
     info = json.loads((Path(recording["root"]) / "meta" / "info.json").read_text())
     h, w, _ = info["features"][keys.rgb_key("top")]["shape"]
-    features = json.dumps({keys.OBS_STATE: {"type": "STATE", "shape": [14]},
-                           keys.rgb_key("top"): {"type": "VISUAL", "shape": [3, h, w]}})
+    features = json.dumps(
+        {
+            keys.OBS_STATE: {"type": "STATE", "shape": [14]},
+            keys.rgb_key("top"): {"type": "VISUAL", "shape": [3, h, w]},
+        }
+    )
     train_dir, eval_dir = out_dir / "act_train", out_dir / "act_eval"
-    train = [executable("lerobot-train"), "--policy.type=act", "--policy.pretrained_backbone_weights=null",
-             f"--policy.input_features={features}", f"--dataset.repo_id={recording['repo_id']}",
-             f"--dataset.root={recording['root']}", "--policy.device=cpu", "--policy.push_to_hub=false",
-             "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2", "--wandb.enable=false",
-             f"--output_dir={train_dir}"]
-    evaluate = [executable("lerobot-eval"), f"--policy.path={train_dir}/checkpoints/last/pretrained_model",
-                "--env.type=aloha_3d", f"--env.task={recording['task']}", "--env.control=joint",
-                f"--env.image_height={h}", f"--env.image_width={w}", "--eval.n_episodes=1",
-                "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}"]
+    train = [
+        executable("lerobot-train"),
+        "--policy.type=act",
+        "--policy.pretrained_backbone_weights=null",
+        f"--policy.input_features={features}",
+        f"--dataset.repo_id={recording['repo_id']}",
+        f"--dataset.root={recording['root']}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--steps=2",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--save_freq=2",
+        "--wandb.enable=false",
+        f"--output_dir={train_dir}",
+    ]
+    evaluate = [
+        executable("lerobot-eval"),
+        f"--policy.path={train_dir}/checkpoints/last/pretrained_model",
+        "--env.type=aloha_3d",
+        f"--env.task={recording['task']}",
+        "--env.control=joint",
+        f"--env.image_height={h}",
+        f"--env.image_width={w}",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--policy.device=cpu",
+        f"--output_dir={eval_dir}",
+    ]
     out = {"task": recording["task"], "repo_id": recording["repo_id"], "commands": []}
     for name, cmd, folder in (("train", train, train_dir), ("eval", evaluate, eval_dir)):
         if folder.exists():
@@ -127,10 +164,16 @@ def readme_section(result: dict) -> str:
     ]
     acc = {(a["task"], a["control"]): a for a in result.get("expert_acceptance", [])}
     for s in result.get("step_time", []):
-        cells = [f"{acc[(s['task'], c)]['accepted']}/{acc[(s['task'], c)]['num_seeds']}"
-                 if (s["task"], c) in acc else "-" for c in CONTROLS]
-        lines.append(f"| {s['task']} | {s['aloha_3d']['step_ms']:.1f} | {s['stock_aloha_step_ms']:.1f} | "
-                     f"{s['speedup']:.1f}x | {cells[0]} | {cells[1]} |")
+        cells = [
+            f"{acc[(s['task'], c)]['accepted']}/{acc[(s['task'], c)]['num_seeds']}"
+            if (s["task"], c) in acc
+            else "-"
+            for c in CONTROLS
+        ]
+        lines.append(
+            f"| {s['task']} | {s['aloha_3d']['step_ms']:.1f} | {s['stock_aloha_step_ms']:.1f} | "
+            f"{s['speedup']:.1f}x | {cells[0]} | {cells[1]} |"
+        )
     lines += [
         "",
         "Step time: one `aloha_3d` step with one 240x320 top camera (RGB + depth rendered at that size, no "
@@ -143,12 +186,17 @@ def readme_section(result: dict) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for r in result.get("recording", []):
-        flow = (f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']}"
-                if r["flow_within_2mm"] is not None else "-")
-        lines.append(f"| `{r['repo_id']}` | {r['control']} | {r['episodes']} | {r['frames']} | "
-                     f"{r['frames_per_s']:.1f} ({r['num_workers']} workers, "
-                     f"load {r['load_average_at_start']:.1f}) | "
-                     f"{flow} | ok, action dim {r['action_dim']} |")
+        flow = (
+            f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']}"
+            if r["flow_within_2mm"] is not None
+            else "-"
+        )
+        lines.append(
+            f"| `{r['repo_id']}` | {r['control']} | {r['episodes']} | {r['frames']} | "
+            f"{r['frames_per_s']:.1f} ({r['num_workers']} workers, "
+            f"load {r['load_average_at_start']:.1f}) | "
+            f"{flow} | ok, action dim {r['action_dim']} |"
+        )
     lines += [
         "",
         "Datasets: 120x160 top camera (the `cpu-aloha-*` protocols' resolution), recorded by "
@@ -158,12 +206,17 @@ def readme_section(result: dict) -> str:
     ]
     for c in result.get("lerobot_check", []):
         ok = c.get("train_returncode") == 0 and c.get("eval_returncode") == 0
-        lines += ["", f"LeRobot's own tools on `{c['repo_id']}` ({'passed' if ok else 'FAILED'}): "
-                  f"built-in ACT trained 2 steps ({c.get('train_wall_s', 0):.0f} s), then "
-                  f"`lerobot-eval --env.type=aloha_3d` ran {c.get('eval_episodes', 0)} full episode from "
-                  f"that checkpoint ({c.get('eval_wall_s', 0):.0f} s; success is not the point of 2 steps):",
-                  "", "```bash",
-                  *[cmd.replace(str(REPO_ROOT) + "/", "") for cmd in c["commands"]], "```"]
+        lines += [
+            "",
+            f"LeRobot's own tools on `{c['repo_id']}` ({'passed' if ok else 'FAILED'}): "
+            f"built-in ACT trained 2 steps ({c.get('train_wall_s', 0):.0f} s), then "
+            f"`lerobot-eval --env.type=aloha_3d` ran {c.get('eval_episodes', 0)} full episode from "
+            f"that checkpoint ({c.get('eval_wall_s', 0):.0f} s; success is not the point of 2 steps):",
+            "",
+            "```bash",
+            *[cmd.replace(str(REPO_ROOT) + "/", "") for cmd in c["commands"]],
+            "```",
+        ]
     return "\n".join(lines)
 
 
@@ -184,8 +237,14 @@ def main(argv=None):
     p.add_argument("--fresh", action="store_true", help="measure every stage again instead of resuming")
     p.add_argument("--redo", default="", help="comma-separated stages to measure again, e.g. step_time")
     p.add_argument("--readme_only", action="store_true")
-    args, result = start_stack_run(p, argv, readme_section, "aloha-data", "aloha_data_stack",
-                                   "lerobot_flowpolicies.studies.aloha_data_stack")
+    args, result = start_stack_run(
+        p,
+        argv,
+        readme_section,
+        "aloha-data",
+        "aloha_data_stack",
+        "lerobot_flowpolicies.studies.aloha_data_stack",
+    )
     if result is None:
         return
     results = Path(args.results)

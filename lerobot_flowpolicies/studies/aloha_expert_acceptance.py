@@ -17,13 +17,15 @@ import json
 import time
 
 
-def acceptance(task: str, control: str, seeds: range, episode_length: int = 400,
-               variant: str | None = None) -> dict:
+def acceptance(
+    task: str, control: str, seeds: range, episode_length: int = 400, variant: str | None = None
+) -> dict:
     from lerobot_flowpolicies.data.experts import make_expert
     from lerobot_flowpolicies.envs.configs import Aloha3DEnvConfig
 
-    cfg = Aloha3DEnvConfig(task=task, control=control, image_height=8, image_width=8,
-                           episode_length=episode_length)
+    cfg = Aloha3DEnvConfig(
+        task=task, control=control, image_height=8, image_width=8, episode_length=episode_length
+    )
     env = cfg.make_single_env()
     expert = make_expert(cfg, variant)
     failed, steps = [], []
@@ -41,9 +43,13 @@ def acceptance(task: str, control: str, seeds: range, episode_length: int = 400,
             failed.append(seed)
     n = len(seeds)
     return {
-        "task": task, "control": control, "variant": expert.variant, "num_seeds": n,
+        "task": task,
+        "control": control,
+        "variant": expert.variant,
+        "num_seeds": n,
         "accepted": n - len(failed),
-        "acceptance_rate": (n - len(failed)) / n, "failed_seeds": failed,
+        "acceptance_rate": (n - len(failed)) / n,
+        "failed_seeds": failed,
         "mean_steps_to_success": sum(steps) / max(len(steps), 1),
         "seconds": round(time.perf_counter() - start, 1),
     }
@@ -56,8 +62,9 @@ def main(argv=None):
     p.add_argument("--tasks", nargs="+", default=["AlohaTransferCube-v0", "AlohaInsertion-v0"])
     p.add_argument("--controls", nargs="+", default=["ee", "joint"])
     p.add_argument("--episode_length", type=int, default=400)
-    p.add_argument("--expert_variant", default=None,
-                   help="one of a task's alternative scripts (default: its default)")
+    p.add_argument(
+        "--expert_variant", default=None, help="one of a task's alternative scripts (default: its default)"
+    )
     args = p.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.num_seeds)
     for task in args.tasks:

@@ -40,7 +40,9 @@ def step_time_ratio(task: str, steps: int) -> dict:
     ours.reset(seed=0)
     times = {"stock_metaworld": step_ms(stock, actions), "metaworld_3d": step_ms(ours, actions)}
     return {
-        "task": task, "steps": steps, "stock_metaworld_step_ms": times["stock_metaworld"],
+        "task": task,
+        "steps": steps,
+        "stock_metaworld_step_ms": times["stock_metaworld"],
         "metaworld_3d_step_ms": times["metaworld_3d"],
         "ratio_ours_over_stock": times["metaworld_3d"] / times["stock_metaworld"],
         "stock_emits": "480x480 RGB corner2",
@@ -71,14 +73,22 @@ def record_and_check(task: str, root: Path, episodes: int, workers: int) -> dict
 
     repo_id = f"local/mw_{task.removesuffix('-v3').replace('-', '_')}"
     cfg = RecordConfig(
-        env=MetaWorld3DEnvConfig(task=task), dataset=DatasetOutputConfig(repo_id=repo_id, root=str(root)),
-        num_episodes=episodes, num_workers=workers, overwrite=True,
+        env=MetaWorld3DEnvConfig(task=task),
+        dataset=DatasetOutputConfig(repo_id=repo_id, root=str(root)),
+        num_episodes=episodes,
+        num_workers=workers,
+        overwrite=True,
     )
     record(cfg)
     meta = json.loads((root / "meta/flowpolicies_recording.json").read_text())
     return {
-        "task": task, "repo_id": repo_id, "root": str(root), "episodes": len(meta["episode_seeds"]),
-        "frames": meta["frames"], "frames_per_s": meta["frames_per_s"], "num_workers": workers,
+        "task": task,
+        "repo_id": repo_id,
+        "root": str(root),
+        "episodes": len(meta["episode_seeds"]),
+        "frames": meta["frames"],
+        "frames_per_s": meta["frames_per_s"],
+        "num_workers": workers,
         "recorder_acceptance": meta["acceptance_rate"],
         **flow_label_accuracy(root, repo_id, min(3, episodes)),
     }
@@ -117,7 +127,8 @@ def readme_section(result: dict) -> str:
             f"{r['frames_per_s']:.1f} ({r['num_workers']} workers) | "
             f"{100 * r['flow_within_2mm']:.1f}% of {r['flow_points_checked']} | "
             f"{1000 * r['flow_error_median_mm']:.2f} |"
-            if s and a and r else f"| {task} | - | - | - | - | - | - | - |"
+            if s and a and r
+            else f"| {task} | - | - | - | - | - | - | - |"
         )
     lines.append("")
     lines.append(
@@ -131,8 +142,9 @@ def readme_section(result: dict) -> str:
     return "\n".join(lines)
 
 
-def update_readme(section: str, name: str = "data",
-                  readme: Path = REPO_ROOT / "docs" / "data-stack.md") -> bool:
+def update_readme(
+    section: str, name: str = "data", readme: Path = REPO_ROOT / "docs" / "data-stack.md"
+) -> bool:
     """Replace the ``<!-- name:start/end -->`` section of the data-stack page; False without the markers."""
     from lerobot_flowpolicies.bench.report import replace_section
 
@@ -153,9 +165,12 @@ def start_stack_run(parser: argparse.ArgumentParser, argv, render, section: str,
         return args, None
     prepare_process(1)
     header = {
-        "kind": kind, "date": datetime.date.today().isoformat(),
+        "kind": kind,
+        "date": datetime.date.today().isoformat(),
         "tasks": [t for t in args.tasks.split(",") if t],
-        "commit": git_commit(), "machine": machine_info(), "packages": package_versions(),
+        "commit": git_commit(),
+        "machine": machine_info(),
+        "packages": package_versions(),
         "command": study_command(module, argv),
     }
     return args, header
@@ -172,15 +187,17 @@ def main(argv=None):
     p.add_argument("--out_dir", default="outputs/data_stack")
     p.add_argument("--results", default=str(REPO_ROOT / "docs/results/data_stack.json"))
     p.add_argument("--readme_only", action="store_true")
-    args, result = start_stack_run(p, argv, readme_section, "data", "data_stack",
-                                   "lerobot_flowpolicies.studies.data_stack")
+    args, result = start_stack_run(
+        p, argv, readme_section, "data", "data_stack", "lerobot_flowpolicies.studies.data_stack"
+    )
     if result is None:
         return
     tasks = result["tasks"]
     result["step_time"] = [step_time_ratio(t, args.steps) for t in tasks]
     result["expert_acceptance"] = [expert_acceptance(t, args.acceptance_seeds) for t in tasks]
-    result["recording"] = [record_and_check(t, Path(args.out_dir) / t, args.episodes, args.workers)
-                           for t in tasks]
+    result["recording"] = [
+        record_and_check(t, Path(args.out_dir) / t, args.episodes, args.workers) for t in tasks
+    ]
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     Path(args.results).write_text(json.dumps(result, indent=2, default=str))
     section = readme_section(result)

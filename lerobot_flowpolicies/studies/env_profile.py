@@ -106,14 +106,16 @@ def interleaved_steps(envs: dict, actions: np.ndarray, reference: dict) -> dict:
     times = {k: [] for k in envs}
     names = list(envs)
     for i, a in enumerate(actions):
-        order = names[i % len(names):] + names[: i % len(names)]
+        order = names[i % len(names) :] + names[: i % len(names)]
         for name in order:
             with _fps_mode(reference.get(name, False)):
                 t0 = time.perf_counter()
                 envs[name].step(a)
                 times[name].append(1e3 * (time.perf_counter() - t0))
-    return {k: {"mean_ms": round(statistics.fmean(v), 3), "median_ms": round(statistics.median(v), 3)}
-            for k, v in times.items()}
+    return {
+        k: {"mean_ms": round(statistics.fmean(v), 3), "median_ms": round(statistics.median(v), 3)}
+        for k, v in times.items()
+    }
 
 
 def main(argv=None):
@@ -121,14 +123,17 @@ def main(argv=None):
     p.add_argument("--env", default="metaworld_3d", choices=["metaworld_3d", "aloha_3d"])
     p.add_argument("--task", default="button-press-v3")
     p.add_argument("--steps", type=int, default=40)
-    p.add_argument("--stock", action="store_true",
-                   help="also step LeRobot's stock env (the data-stack ratio)")
+    p.add_argument(
+        "--stock", action="store_true", help="also step LeRobot's stock env (the data-stack ratio)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     prepare_process(1)
-    envs = {"after": make_env(args.env, args.task, reference=False),
-            "before": make_env(args.env, args.task, reference=True)}
+    envs = {
+        "after": make_env(args.env, args.task, reference=False),
+        "before": make_env(args.env, args.task, reference=True),
+    }
     if args.stock:
         envs["stock"] = stock_env(args.env, args.task)
     actions = _actions(envs["after"], args.steps, args.seed)
@@ -137,7 +142,9 @@ def main(argv=None):
             env.step(actions[0])
     steps = interleaved_steps(envs, actions, reference={"before": True})
     out = {
-        "env": args.env, "task": args.task, "steps": args.steps,
+        "env": args.env,
+        "task": args.task,
+        "steps": args.steps,
         "step": steps,
         "speedup_after_over_before": round(steps["before"]["mean_ms"] / steps["after"]["mean_ms"], 3),
         "breakdown_after": breakdown(make_env(args.env, args.task, False), actions, reference=False),

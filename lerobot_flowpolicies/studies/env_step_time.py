@@ -66,13 +66,15 @@ def stock_aloha_step_ms(task: str, steps: int, warmup: int) -> float:
     return step_ms(env, [start_pose(env)] * steps, warmup)
 
 
-def aloha_3d_step_ms(task: str, steps: int, warmup: int, height: int, width: int, num_points: int,
-                     camera: str) -> dict:
+def aloha_3d_step_ms(
+    task: str, steps: int, warmup: int, height: int, width: int, num_points: int, camera: str
+) -> dict:
     from lerobot_flowpolicies.envs.configs import Aloha3DEnvConfig
     from lerobot_flowpolicies.spatial.geometry import point_cloud_numpy
 
-    cfg = Aloha3DEnvConfig(task=task, cameras=[camera], image_height=height, image_width=width,
-                           num_points=num_points)
+    cfg = Aloha3DEnvConfig(
+        task=task, cameras=[camera], image_height=height, image_width=width, num_points=num_points
+    )
     env = cfg.make_single_env()
     hold = start_pose(env)
     full = step_ms(env, [hold] * steps, warmup)
@@ -81,8 +83,14 @@ def aloha_3d_step_ms(task: str, steps: int, warmup: int, height: int, width: int
     frame = env.rig.render(env.data)[camera]
     cloud = _time(
         lambda: point_cloud_numpy(
-            [frame.depth], [frame.intrinsics], [frame.extrinsics], num_points, colors=[frame.rgb / 255.0],
-            bounds_min=env.bounds[0], bounds_max=env.bounds[1], zfar=env.rig.zfar,
+            [frame.depth],
+            [frame.intrinsics],
+            [frame.extrinsics],
+            num_points,
+            colors=[frame.rgb / 255.0],
+            bounds_min=env.bounds[0],
+            bounds_max=env.bounds[1],
+            zfar=env.rig.zfar,
         ),
         max(steps // 5, 3),
     )
@@ -100,13 +108,17 @@ def main(argv=None):
     p.add_argument("--camera", default="top")
     args = p.parse_args(argv)
     prepare_process(1)
-    ours = aloha_3d_step_ms(args.task, args.steps, args.warmup, args.height, args.width, args.num_points,
-                            args.camera)
+    ours = aloha_3d_step_ms(
+        args.task, args.steps, args.warmup, args.height, args.width, args.num_points, args.camera
+    )
     stock = stock_aloha_step_ms(args.task, args.steps, args.warmup)
     out = {
-        "task": args.task, "camera": args.camera, "image": [args.height, args.width],
+        "task": args.task,
+        "camera": args.camera,
+        "image": [args.height, args.width],
         "num_points": args.num_points,
-        "stock_aloha_step_ms": stock, "aloha_3d": ours,
+        "stock_aloha_step_ms": stock,
+        "aloha_3d": ours,
         "speedup_full_step": stock / ours["step_ms"],
         # RGB-D + calibration only (what a policy building its cloud from depth needs)
         "speedup_physics_and_render": stock / (ours["physics_ms"] + ours["render_rgb_depth_ms"]),

@@ -39,15 +39,24 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         )
     demos = bench.ensure_dataset(run.env, run.task)
     # held-out episodes: recorded and cached like the demos, from seeds of their own
-    heldout = bench.ensure_dataset(run.env, run.task, n_demos=cfg.heldout_episodes,
-                                   seed_start=cfg.heldout_seed_start)
+    heldout = bench.ensure_dataset(
+        run.env, run.task, n_demos=cfg.heldout_episodes, seed_start=cfg.heldout_seed_start
+    )
     clash = sorted(demos.tried_seeds & heldout.tried_seeds)
     if clash:
-        raise BenchError(f"held-out seeds {clash[:5]} were also tried for the demos of {demos.root}: "
-                         "raise --heldout_seed_start")
-    result = flow_endpoint_error(training.checkpoint, heldout.root, heldout.repo_id,
-                                 batch_size=cfg.flow_batch_size, seed=run.seed, device=cfg.device,
-                                 plan_sources=cfg.plan_sources)
+        raise BenchError(
+            f"held-out seeds {clash[:5]} were also tried for the demos of {demos.root}: "
+            "raise --heldout_seed_start"
+        )
+    result = flow_endpoint_error(
+        training.checkpoint,
+        heldout.root,
+        heldout.repo_id,
+        batch_size=cfg.flow_batch_size,
+        seed=run.seed,
+        device=cfg.device,
+        plan_sources=cfg.plan_sources,
+    )
     return {
         "kind": "flow_error",
         "policy": run.preset.policy_type,
@@ -62,8 +71,18 @@ def measure(cfg: FlowErrorConfig, run: RunSpec, argv: list[str]) -> dict:
         "seed": run.seed,
         "heldout_seeds": heldout.recording.get("episode_seeds"),
         "dataset": heldout.repo_id,
-        **{k: result[k] for k in ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm",
-                                  "num_inference_steps", "action_l1_by_plan") if k in result},
+        **{
+            k: result[k]
+            for k in (
+                "frames",
+                "valid_entries",
+                "flow_epe_mm",
+                "zero_flow_epe_mm",
+                "num_inference_steps",
+                "action_l1_by_plan",
+            )
+            if k in result
+        },
         "train_steps": training.steps,
         "commands": [c for c in (heldout.record_command,) if c]
         + [shlex.join(["flowpolicies-bench", "flow-error", *argv])],
@@ -86,8 +105,10 @@ def run_flow_errors(cfg: FlowErrorConfig, argv: list[str]) -> list[dict]:
             continue
         row = measure(cfg, run, argv)
         write_result(row, flow_error_path(cfg, run))
-        print(f"{label} / {run.task}: flow EPE {row['flow_epe_mm']:.2f} mm "
-              f"(zero flow {row['zero_flow_epe_mm']:.2f} mm) "
-              f"over {row['frames']} held-out frames -> {flow_error_path(cfg, run)}")
+        print(
+            f"{label} / {run.task}: flow EPE {row['flow_epe_mm']:.2f} mm "
+            f"(zero flow {row['zero_flow_epe_mm']:.2f} mm) "
+            f"over {row['frames']} held-out frames -> {flow_error_path(cfg, run)}"
+        )
         rows.append(row)
     return rows

@@ -72,8 +72,10 @@ def op_profile(fn, top: int = 8) -> dict:
         "wall_ms_profiled": round(1e3 * wall, 2),
         "aten_self_ms": round(1e3 * inside, 2),
         "outside_aten_fraction": round(max(0.0, 1 - inside / wall), 3),
-        "top_ops": [{"op": e.key, "self_ms": round(e.self_cpu_time_total / 1e3, 2), "calls": e.count}
-                    for e in heaviest],
+        "top_ops": [
+            {"op": e.key, "self_ms": round(e.self_cpu_time_total / 1e3, 2), "calls": e.count}
+            for e in heaviest
+        ],
     }
 
 
@@ -82,10 +84,12 @@ def train_step_parts(p, cfg, steps: int) -> dict:
     import torch
     from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
 
-    ds = LeRobotDataset(p.meta.repo_id, root=p.meta.root,
-                        delta_timestamps=resolve_delta_timestamps(p.pcfg, p.meta))
-    loader = iter(torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True,
-                                              num_workers=0))
+    ds = LeRobotDataset(
+        p.meta.repo_id, root=p.meta.root, delta_timestamps=resolve_delta_timestamps(p.pcfg, p.meta)
+    )
+    loader = iter(
+        torch.utils.data.DataLoader(ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0)
+    )
     optimizer = p.pcfg.get_optimizer_preset().build(p.policy.get_optim_params())
     p.policy.train()
     parts: dict[str, list[float]] = defaultdict(list)
@@ -109,8 +113,14 @@ def train_step_parts(p, cfg, steps: int) -> dict:
                 p.policy.update()
             t5 = time.perf_counter()
             if i:  # the first step is the warm-up
-                for name, a, b in (("data_loading", t0, t1), ("preprocessor", t1, t2), ("forward", t2, t3),
-                                   ("backward", t3, t4), ("optimizer", t4, t5), ("total", t0, t5)):
+                for name, a, b in (
+                    ("data_loading", t0, t1),
+                    ("preprocessor", t1, t2),
+                    ("forward", t2, t3),
+                    ("backward", t3, t4),
+                    ("optimizer", t4, t5),
+                    ("total", t0, t5),
+                ):
                     parts[name].append(1e3 * (b - a))
     finally:
         p.policy.eval()
@@ -141,16 +151,28 @@ def main(argv=None):
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
     specs = [s for s in args.policies.split(",") if s]
-    cfg = LatencyConfig(policies=specs, task=args.task, n_demos=args.n_demos, work_dir=Path(args.work_dir),
-                        train_batch_size=args.train_batch_size, num_threads=args.num_threads)
+    cfg = LatencyConfig(
+        policies=specs,
+        task=args.task,
+        n_demos=args.n_demos,
+        work_dir=Path(args.work_dir),
+        train_batch_size=args.train_batch_size,
+        num_threads=args.num_threads,
+    )
     bench, ds = lat.ensure_latency_dataset(cfg)
     env_cfg = lat.make_env_config(cfg.env, cfg.task, cfg.env_args)
     frames = lat.collect_observations(env_cfg, 1, n_frames=4, seed=0)
     peak = lat.matmul_peak_gflops()
-    result = {"task": args.task, "num_threads": torch.get_num_threads(),
-              "matmul_peak_gflop_per_s": round(peak, 2),
-              "cpu_bf16": lat.cpu_bf16_support(), "machine": machine_info(), "load_average": os.getloadavg(),
-              "command": study_command("lerobot_flowpolicies.studies.model_profile", argv), "policies": {}}
+    result = {
+        "task": args.task,
+        "num_threads": torch.get_num_threads(),
+        "matmul_peak_gflop_per_s": round(peak, 2),
+        "cpu_bf16": lat.cpu_bf16_support(),
+        "machine": machine_info(),
+        "load_average": os.getloadavg(),
+        "command": study_command("lerobot_flowpolicies.studies.model_profile", argv),
+        "policies": {},
+    }
     for spec in specs:
         preset = resolve_preset(spec)
         view, _ = bench.training_view(ds, preset)
@@ -172,26 +194,34 @@ def main(argv=None):
         chunk_ms = statistics.median(walls)
         flops = lat.chunk_flops(prep, 1, "cpu")
         mods = module_times(prep.policy, chunk)
-        heavy = {k: v for k, v in sorted(mods.items(), key=lambda kv: -kv[1]["ms"])
-                 if v["ms"] >= 0.02 * chunk_ms}
+        heavy = {
+            k: v for k, v in sorted(mods.items(), key=lambda kv: -kv[1]["ms"]) if v["ms"] >= 0.02 * chunk_ms
+        }
         entry = {
-            "chunk_ms": round(chunk_ms, 2), "chunk_ms_all": [round(w, 2) for w in walls],
+            "chunk_ms": round(chunk_ms, 2),
+            "chunk_ms_all": [round(w, 2) for w in walls],
             "flops_per_chunk": flops,
             "chunk_fraction_of_peak": lat.fraction_of_peak(flops, chunk_ms / 1e3, peak),
-            "chunk_modules": heavy, "chunk_ops": op_profile(chunk),
+            "chunk_modules": heavy,
+            "chunk_ops": op_profile(chunk),
             "params": prep.params,
         }
         if args.train_steps > 0:
             entry["train_step"] = train_step_parts(prep, cfg, args.train_steps)
             flops_cfg = LatencyConfig(train_batch_size=args.train_batch_size, train_iters=0)
-            _, flops_sample = lat.train_throughput(prep.policy, prep.pcfg, prep.pre, prep.meta, "cpu",
-                                                   flops_cfg)
+            _, flops_sample = lat.train_throughput(
+                prep.policy, prep.pcfg, prep.pre, prep.meta, "cpu", flops_cfg
+            )
             entry["train_flops_per_sample"] = round(flops_sample)
             entry["train_fraction_of_peak"] = lat.fraction_of_peak(
-                flops_sample, 1 / entry["train_step"]["samples_per_s"], peak)
+                flops_sample, 1 / entry["train_step"]["samples_per_s"], peak
+            )
         result["policies"][spec] = entry
-        print(f"model_profile: {spec}: chunk {chunk_ms:.1f} ms, {flops / 1e9:.2f} GFLOP, "
-              f"train {entry.get('train_step', {}).get('samples_per_s')} samples/s", flush=True)
+        print(
+            f"model_profile: {spec}: chunk {chunk_ms:.1f} ms, {flops / 1e9:.2f} GFLOP, "
+            f"train {entry.get('train_step', {}).get('samples_per_s')} samples/s",
+            flush=True,
+        )
         del prep
     print_report(result, args.out)
 

@@ -60,20 +60,31 @@ def held_out_action_error(
         policy.ema = None  # inference_model is then the online model
     policy.config.device = device
     policy.to(device).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint),
-                                      preprocessor_overrides={"device_processor": {"device": device}})
+    pre, _ = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(checkpoint),
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
-                        delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    ds = LeRobotDataset(
+        repo_id,
+        root=dataset_root,
+        episodes=episodes,
+        delta_timestamps=resolve_delta_timestamps(policy.config, meta),
+    )
     indices = list(range(0, len(ds), frame_stride))[: max_frames or None]
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False)
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False
+    )
     n_scales = len(policy.config.active_scales)
     fixed_scale = {"hierarchical": None, "finest": n_scales - 1, "coarsest": 0}
     err = dict.fromkeys((*SCALE_MODES, "zero"), 0.0)
     weight, frames = 0.0, 0
     generator = torch.Generator(device=device).manual_seed(seed)
     for raw in loader:
-        batch = pre({k: v for k, v in raw.items() if k.startswith("observation.") or k in (ACTION, "action_is_pad")})
+        batch = pre(
+            {k: v for k, v in raw.items() if k.startswith("observation.") or k in (ACTION, "action_is_pad")}
+        )
         rgb, depth, state = policy._inputs(batch)
         target = batch[ACTION]
         keep = (~batch["action_is_pad"].bool()).float()[..., None]
@@ -100,10 +111,15 @@ def held_out_action_error(
 
 def main(argv: list[str] | None = None) -> None:
     checkpoint, opts = parse_checkpoint_args(argv, __doc__)
-    emit_json(held_out_action_error(
-        checkpoint, frame_stride=int(opts.get("frame_stride", 1)), weights=opts.get("weights", "ema"),
-        **dataset_options(opts, batch_size=64),
-    ), opts)
+    emit_json(
+        held_out_action_error(
+            checkpoint,
+            frame_stride=int(opts.get("frame_stride", 1)),
+            weights=opts.get("weights", "ema"),
+            **dataset_options(opts, batch_size=64),
+        ),
+        opts,
+    )
 
 
 if __name__ == "__main__":

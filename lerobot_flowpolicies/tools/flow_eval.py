@@ -49,16 +49,27 @@ def flow_endpoint_error(
     policy.to(device).eval()
     if not policy.config.use_flow:
         raise ValueError(f"{checkpoint} was trained with use_flow=false: it predicts no flow")
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint),
-                                      preprocessor_overrides={"device_processor": {"device": device}})
+    pre, _ = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(checkpoint),
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     missing = [k for k in SCENE_FLOW_KEYS if k not in meta.features]
     if missing:
-        raise KeyError(f"dataset {repo_id!r} lacks the flow labels {missing}: record it with --scene_flow=true")
-    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
-                        delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+        raise KeyError(
+            f"dataset {repo_id!r} lacks the flow labels {missing}: record it with --scene_flow=true"
+        )
+    ds = LeRobotDataset(
+        repo_id,
+        root=dataset_root,
+        episodes=episodes,
+        delta_timestamps=resolve_delta_timestamps(policy.config, meta),
+    )
     indices = list(range(len(ds)))[: max_frames or None]
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False)
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(ds, indices), batch_size=batch_size, shuffle=False
+    )
     model = policy.inference_model
     generator = torch.Generator(device=device).manual_seed(seed)
     err_sum, n_valid, n_frames, static_sum = 0.0, 0.0, 0, 0.0
@@ -70,14 +81,22 @@ def flow_endpoint_error(
         batch = policy._time_batch(pre(obs))
         global_cond, cloud, local = model.encode_observations(batch)
         queries, flow_gt, valid = model.flow_targets(batch)
-        flow = model.sample_flow(model.query_features(queries, cloud, local), global_cond, generator=generator)
+        flow = model.sample_flow(
+            model.query_features(queries, cloud, local), global_cond, generator=generator
+        )
         if plan_sources:
             noise = torch.randn(batch["action"].shape, generator=generator, device=device)
             keep = (~batch["action_is_pad"].bool()).float()[..., None]
-            for name, plan_flow in (("predicted", flow), ("ground_truth", flow_gt), ("zero", torch.zeros_like(flow_gt))):
+            for name, plan_flow in (
+                ("predicted", flow),
+                ("ground_truth", flow_gt),
+                ("zero", torch.zeros_like(flow_gt)),
+            ):
                 cond = torch.cat([global_cond, model.plan_encoder(plan_flow, queries)], dim=-1)
                 actions = model.sample_actions(cond, noise=noise.clone())
-                action_err[name] += float(((actions - batch["action"]).abs() * keep).sum() / actions.shape[-1])
+                action_err[name] += float(
+                    ((actions - batch["action"]).abs() * keep).sum() / actions.shape[-1]
+                )
             action_n += float(keep.sum())
         pred = flow.transpose(1, 2) * model.flow_scale  # (B, T_f, M, 3) metres
         gt = batch[FLOW_DISPLACEMENTS][:, -1].float()
@@ -104,10 +123,14 @@ def flow_endpoint_error(
 
 def main(argv: list[str] | None = None) -> None:
     checkpoint, opts = parse_checkpoint_args(argv, __doc__)
-    emit_json(flow_endpoint_error(
-        checkpoint, plan_sources=opts.get("plan_sources", "false").lower() == "true",
-        **dataset_options(opts, batch_size=32),
-    ), opts)
+    emit_json(
+        flow_endpoint_error(
+            checkpoint,
+            plan_sources=opts.get("plan_sources", "false").lower() == "true",
+            **dataset_options(opts, batch_size=32),
+        ),
+        opts,
+    )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,9 @@ PRED_COLOR = "tab:blue"
 GT_COLOR = "tab:orange"
 
 
-def flow_trajectories(query_points: np.ndarray, displacements: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+def flow_trajectories(
+    query_points: np.ndarray, displacements: np.ndarray, valid: np.ndarray | None = None
+) -> np.ndarray:
     """(M, 3) + (T_f, M, 3) [+ (T_f, M)] -> (M, T_f + 1, 3) positions; invalid steps do not move."""
     q = np.asarray(query_points, dtype=np.float64)[..., :3]
     d = np.asarray(displacements, dtype=np.float64)
@@ -91,8 +93,17 @@ def render_flow_quiver(
         if len(traj):
             tail = traj[:, -2]
             head = traj[:, -1] - tail
-            ax.quiver(tail[:, 0], tail[:, 1], tail[:, 2], head[:, 0], head[:, 1], head[:, 2], color=color,
-                      arrow_length_ratio=0.6, normalize=False)
+            ax.quiver(
+                tail[:, 0],
+                tail[:, 1],
+                tail[:, 2],
+                head[:, 0],
+                head[:, 1],
+                head[:, 2],
+                color=color,
+                arrow_length_ratio=0.6,
+                normalize=False,
+            )
     if gt_displacements is not None:
         title += f"  (EPE {endpoint_error_mm(pred_displacements, gt_displacements, valid):.2f} mm)"
     ax.set_title(title + (f"  [x{exaggerate:g}]" if exaggerate != 1 else ""), fontsize=9)
@@ -107,8 +118,11 @@ def render_policy_flow(flow: dict, path: str | Path, title: str) -> np.ndarray:
     """Batch element 0 of a 3dfdp policy's ``last_flow`` as a quiver PNG: what ``--policy.flow_viz_dir``
     writes (the package's registration installs this as the policy's flow renderer)."""
     return render_flow_quiver(
-        flow["query_points"][0].cpu().numpy(), flow["displacements"][0].cpu().numpy(),
-        point_cloud=flow["point_cloud"][0, :, :3].cpu().numpy(), path=path, title=title,
+        flow["query_points"][0].cpu().numpy(),
+        flow["displacements"][0].cpu().numpy(),
+        point_cloud=flow["point_cloud"][0, :, :3].cpu().numpy(),
+        path=path,
+        title=title,
     )
 
 
@@ -151,8 +165,16 @@ def render_flow_overlay(
         uv = uv.numpy().reshape(traj.shape[0], traj.shape[1], 2)
         ok = (z.numpy().reshape(traj.shape[0], -1) > 0).all(axis=1)
         for j in np.flatnonzero(ok):
-            ax.plot(uv[j, :, 0], uv[j, :, 1], color=color, lw=1.2, label=label if j == np.flatnonzero(ok)[0] else None)
-            ax.annotate("", xy=uv[j, -1], xytext=uv[j, -2], arrowprops=dict(arrowstyle="->", color=color, lw=1.2))
+            ax.plot(
+                uv[j, :, 0],
+                uv[j, :, 1],
+                color=color,
+                lw=1.2,
+                label=label if j == np.flatnonzero(ok)[0] else None,
+            )
+            ax.annotate(
+                "", xy=uv[j, -1], xytext=uv[j, -2], arrowprops=dict(arrowstyle="->", color=color, lw=1.2)
+            )
     ax.set_xlim(0, width)
     ax.set_ylim(height, 0)
     ax.axis("off")
@@ -235,6 +257,9 @@ def write_flow_rrd(
     for name, disp, v, color in flows:
         traj = flow_trajectories(q, disp, v)
         rec.log(f"world/flow/{name}/trajectories", rr.LineStrips3D(list(traj), colors=color, radii=0.0015))
-        rec.log(f"world/flow/{name}/total", rr.Arrows3D(origins=traj[:, 0], vectors=traj[:, -1] - traj[:, 0], colors=color))
+        rec.log(
+            f"world/flow/{name}/total",
+            rr.Arrows3D(origins=traj[:, 0], vectors=traj[:, -1] - traj[:, 0], colors=color),
+        )
     rec.save(str(path))
     return path

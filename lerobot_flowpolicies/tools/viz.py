@@ -30,7 +30,7 @@ class VizConfig:
 
 def _cameras(features: dict) -> list[str]:
     prefix = "observation.intrinsics."
-    return [k[len(prefix):] for k in features if k.startswith(prefix)]
+    return [k[len(prefix) :] for k in features if k.startswith(prefix)]
 
 
 def check_local_dataset(repo_id: str, root: str | None) -> None:
@@ -50,8 +50,10 @@ def check_local_dataset(repo_id: str, root: str | None) -> None:
         )
     info = Path(root) / "meta" / "info.json"
     if not Path(root).is_dir():
-        raise FileNotFoundError(f"--root={root}: no such folder (expected a LeRobot dataset recorded with "
-                                f"`flowpolicies-record ... --dataset.root={root}`)")
+        raise FileNotFoundError(
+            f"--root={root}: no such folder (expected a LeRobot dataset recorded with "
+            f"`flowpolicies-record ... --dataset.root={root}`)"
+        )
     if not info.exists():
         raise FileNotFoundError(f"--root={root} is not a LeRobot dataset: {info} does not exist")
 
@@ -67,7 +69,9 @@ def load_episode(repo_id: str, root: str | None, episode: int) -> tuple[dict, li
     ds = LeRobotDataset(repo_id, root=root, episodes=[episode], depth_output_unit="m")
     cams = _cameras(ds.meta.features)
     if not cams:
-        raise ValueError(f"{repo_id}: no camera calibration keys (observation.intrinsics.<cam>) in the dataset")
+        raise ValueError(
+            f"{repo_id}: no camera calibration keys (observation.intrinsics.<cam>) in the dataset"
+        )
     columns: dict[str, list] = {}
     for i in range(len(ds)):
         item = ds[i]
@@ -94,12 +98,17 @@ def write_rrd(columns: dict, cams: list[str], path: Path, flow_steps: int, fps: 
             depth = columns[keys.depth_key(cam)][t][0]
             h, w = depth.shape
             rec.log(f"world/{cam}", rr.Transform3D(translation=ext[:3, 3], mat3x3=ext[:3, :3]))
-            rec.log(f"world/{cam}/image", rr.Pinhole(image_from_camera=k, width=w, height=h,
-                                                    camera_xyz=rr.ViewCoordinates.RDF))
+            rec.log(
+                f"world/{cam}/image",
+                rr.Pinhole(image_from_camera=k, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF),
+            )
             rec.log(f"world/{cam}/image/rgb", rr.Image(rgb))
             rec.log(f"world/{cam}/image/depth", rr.DepthImage(depth, meter=1.0))
         cloud = columns[keys.OBS_POINT_CLOUD][t]
-        rec.log("world/point_cloud", rr.Points3D(cloud[:, :3], colors=(cloud[:, 3:6] * 255).astype(np.uint8), radii=0.003))
+        rec.log(
+            "world/point_cloud",
+            rr.Points3D(cloud[:, :3], colors=(cloud[:, 3:6] * 255).astype(np.uint8), radii=0.003),
+        )
         if has_flow:
             origins, vectors = flow_arrows(columns, t, flow_steps)
             rec.log("world/scene_flow", rr.Arrows3D(origins=origins, vectors=vectors, colors=[255, 60, 60]))

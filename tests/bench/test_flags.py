@@ -26,12 +26,23 @@ from tests.conftest import run_cli
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": [4], "names": None},
     "observation.point_cloud": {"dtype": "float32", "shape": [1024, 6], "names": None},
-    "observation.images.corner2": {"dtype": "video", "shape": [128, 128, 3], "names": ["height", "width", "channels"]},
-    "observation.images.corner2_depth": {"dtype": "video", "shape": [128, 128, 1],
-                                         "names": ["height", "width", "channels"]},
+    "observation.images.corner2": {
+        "dtype": "video",
+        "shape": [128, 128, 3],
+        "names": ["height", "width", "channels"],
+    },
+    "observation.images.corner2_depth": {
+        "dtype": "video",
+        "shape": [128, 128, 1],
+        "names": ["height", "width", "channels"],
+    },
     "action": {"dtype": "float32", "shape": [4], "names": None},
 }
-DOCUMENTED = [REPO_ROOT / "README.md", REPO_ROOT / "configs" / "README.md", *sorted((REPO_ROOT / "docs").glob("**/*.md"))]
+DOCUMENTED = [
+    REPO_ROOT / "README.md",
+    REPO_ROOT / "configs" / "README.md",
+    *sorted((REPO_ROOT / "docs").glob("**/*.md")),
+]
 FLAGS_CALL = re.compile(r"\$\(flowpolicies-bench flags ([^)]*)\)")
 FLAGS_MENTION = re.compile(r"flowpolicies-bench flags ([\w./-]+)")
 
@@ -56,8 +67,9 @@ def shell_words(outputs: list[str], cwd: Path) -> list[list[str]]:
     for i, text in enumerate(outputs):
         files.append(cwd / f"out{i}.txt")
         files[-1].write_text(text + "\n")
-    done = subprocess.run(["bash", "-c", script, "bash", *map(str, files)], cwd=cwd, capture_output=True,
-                          text=True, check=True)
+    done = subprocess.run(
+        ["bash", "-c", script, "bash", *map(str, files)], cwd=cwd, capture_output=True, text=True, check=True
+    )
     return [[w for w in line.split("\0") if w] for line in done.stdout.split("\n")[:-1]]
 
 
@@ -106,7 +118,11 @@ def parse_policy_flags(policy_type: str, words: list[str]):
     from lerobot.configs.policies import PreTrainedConfig
 
     cls = PreTrainedConfig.get_choice_class(policy_type)
-    args = [w.replace("--policy.", "--", 1) for w in words if w.startswith("--policy.") and w != f"--policy.type={policy_type}"]
+    args = [
+        w.replace("--policy.", "--", 1)
+        for w in words
+        if w.startswith("--policy.") and w != f"--policy.type={policy_type}"
+    ]
     try:
         return draccus.parse(config_class=cls, args=args)
     except SystemExit as e:
@@ -147,7 +163,9 @@ def test_documented_flag_commands_run_as_written(capsys, dataset_root, tmp_path)
         words = args.split()
         # a placeholder dataset root (DIR, <name>) stands for a recorded dataset
         words = [f"--dataset_root={dataset_root}" if w.startswith("--dataset_root=") else w for w in words]
-        assert words and (PRESET_DIR / f"{words[0]}.json").exists(), f"{where}: no shipped preset {words[0]!r}"
+        assert words and (PRESET_DIR / f"{words[0]}.json").exists(), (
+            f"{where}: no shipped preset {words[0]!r}"
+        )
         outputs.append(flags_output(capsys, *words))
     for (_, _, rest), words in zip(calls, shell_words(outputs, tmp_path), strict=True):
         if not any(w.startswith("--dataset.repo_id=") for w in rest):
@@ -171,13 +189,17 @@ def test_the_console_script_prints_unquoted_words(dataset_root, tmp_path):
 
 def test_flags_refuses_a_value_the_shell_would_split_and_quotes_it_for_eval(capsys, tmp_path):
     preset = tmp_path / "3dfa_spaced.json"
-    preset.write_text(json.dumps({"policy_type": "3dfa", "optimizer_lr": 1e-4,
-                                  "text_prompt": "open the drawer"}))
+    preset.write_text(
+        json.dumps({"policy_type": "3dfa", "optimizer_lr": 1e-4, "text_prompt": "open the drawer"})
+    )
     assert cli.main(["flags", str(preset)]) == 2
     err = capsys.readouterr().err
     assert "--policy.text_prompt=open the drawer" in err and "--quote=true" in err
     quoted = flags_output(capsys, str(preset), "--quote=true")
-    assert shlex.split(quoted) == ["--policy.type=3dfa", "--policy.optimizer_lr=0.0001",
-                                   "--policy.text_prompt=open the drawer"]
+    assert shlex.split(quoted) == [
+        "--policy.type=3dfa",
+        "--policy.optimizer_lr=0.0001",
+        "--policy.text_prompt=open the drawer",
+    ]
     assert cli.main(["flags", "3dfa_cpu", "--dataset-root=x"]) == 2
     assert "unknown argument '--dataset-root=x'" in capsys.readouterr().err

@@ -41,10 +41,23 @@ BIN = Path(sys.executable).parent
 
 def success_row(**kw) -> dict:
     row = {
-        "kind": "success", "policy": "diffusion", "variant": None, "config": "configs/policies/diffusion_cpu.json",
-        "policy_label": "diffusion_cpu", "env": "metaworld_3d", "task": "reach-v3", "preset": "cpu", "seed": 0,
-        "n_demos": 10, "n_eval_episodes": 50, "success_rate": 0.5, "train_steps": 100, "train_wall_s": 60.0,
-        "commit": "abc1234", "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None}, "commands": ["lerobot-train ..."],
+        "kind": "success",
+        "policy": "diffusion",
+        "variant": None,
+        "config": "configs/policies/diffusion_cpu.json",
+        "policy_label": "diffusion_cpu",
+        "env": "metaworld_3d",
+        "task": "reach-v3",
+        "preset": "cpu",
+        "seed": 0,
+        "n_demos": 10,
+        "n_eval_episodes": 50,
+        "success_rate": 0.5,
+        "train_steps": 100,
+        "train_wall_s": 60.0,
+        "commit": "abc1234",
+        "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None},
+        "commands": ["lerobot-train ..."],
     }
     row.update(kw)
     return row
@@ -52,11 +65,23 @@ def success_row(**kw) -> dict:
 
 def latency_row(**kw) -> dict:
     row = {
-        "kind": "latency", "policy": "3dfdp", "variant": None, "policy_label": "3dfdp_cpu", "device": "cpu",
-        "batch_size": 1, "chunk_ms_median": 50.0, "chunk_ms_p90": 60.0, "baseline": "diffusion_cpu",
-        "baseline_chunk_ms_median": 100.0, "speedup": 2.0, "commit": "abc1234",
-        "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None}, "params": 2_500_000,
-        "select_action_ms_mean": 7.0, "train_samples_per_s": 40.0, "train_batch_size": 32,
+        "kind": "latency",
+        "policy": "3dfdp",
+        "variant": None,
+        "policy_label": "3dfdp_cpu",
+        "device": "cpu",
+        "batch_size": 1,
+        "chunk_ms_median": 50.0,
+        "chunk_ms_p90": 60.0,
+        "baseline": "diffusion_cpu",
+        "baseline_chunk_ms_median": 100.0,
+        "speedup": 2.0,
+        "commit": "abc1234",
+        "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None},
+        "params": 2_500_000,
+        "select_action_ms_mean": 7.0,
+        "train_samples_per_s": 40.0,
+        "train_batch_size": 32,
     }
     row.update(kw)
     return row
@@ -67,11 +92,35 @@ def test_required_fields_are_the_contract():
     """The fields every row promises readers of docs/results (the harness may add more, never fewer)."""
     assert set(REQUIRED) == {"success", "latency"}
     assert set(REQUIRED["success"]) == {
-        "policy", "variant", "config", "env", "task", "preset", "seed", "n_demos", "n_eval_episodes",
-        "success_rate", "train_steps", "train_wall_s", "commit", "machine", "commands"}
+        "policy",
+        "variant",
+        "config",
+        "env",
+        "task",
+        "preset",
+        "seed",
+        "n_demos",
+        "n_eval_episodes",
+        "success_rate",
+        "train_steps",
+        "train_wall_s",
+        "commit",
+        "machine",
+        "commands",
+    }
     assert set(REQUIRED["latency"]) == {
-        "policy", "variant", "device", "batch_size", "chunk_ms_median", "chunk_ms_p90", "baseline",
-        "baseline_chunk_ms_median", "speedup", "commit", "machine"}
+        "policy",
+        "variant",
+        "device",
+        "batch_size",
+        "chunk_ms_median",
+        "chunk_ms_p90",
+        "baseline",
+        "baseline_chunk_ms_median",
+        "speedup",
+        "commit",
+        "machine",
+    }
 
 
 def test_validate_row_names_missing_fields_and_bad_rates(tmp_path):
@@ -97,14 +146,21 @@ def test_written_results_load_back(tmp_path):
     write_result(success_row(), tmp_path / "a.json")
     write_result(latency_row(), tmp_path / "lat" / "b.json")
     rows = load_results(tmp_path)
-    assert [(r["kind"], Path(r["_path"]).name) for r in rows] == [("success", "a.json"), ("latency", "b.json")]
+    assert [(r["kind"], Path(r["_path"]).name) for r in rows] == [
+        ("success", "a.json"),
+        ("latency", "b.json"),
+    ]
     assert {k: v for k, v in rows[0].items() if k != "_path"} == success_row()
 
 
 # -- presets -----------------------------------------------------------------------------------------
 def test_baseline_presets_resolve_to_offline_lerobot_flags():
     d = resolve_preset("diffusion_cpu")
-    assert d.policy_type == "diffusion" and d.variant is None and d.config == "configs/policies/diffusion_cpu.json"
+    assert (
+        d.policy_type == "diffusion"
+        and d.variant is None
+        and d.config == "configs/policies/diffusion_cpu.json"
+    )
     args = d.policy_args()
     assert "--policy.pretrained_backbone_weights=null" in args
     assert "--policy.down_dims=[128,256,512]" in args
@@ -118,7 +174,9 @@ def test_baseline_presets_resolve_to_offline_lerobot_flags():
 
 def test_preset_file_rules(tmp_path):
     p = tmp_path / "3dfdp_tiny.json"
-    p.write_text(json.dumps({"_comment": "x", "variant": "noflow", "train": {"batch_size": 4}, "use_flow": False}))
+    p.write_text(
+        json.dumps({"_comment": "x", "variant": "noflow", "train": {"batch_size": 4}, "use_flow": False})
+    )
     preset = load_preset_file(p)
     assert preset.policy_type == "3dfdp"  # from the file-name stem
     assert preset.variant == "noflow" and preset.train_overrides == {"batch_size": 4}
@@ -134,11 +192,23 @@ def test_preset_file_rules(tmp_path):
 
 
 def test_preset_extends_merges_parent_then_child(tmp_path):
-    (tmp_path / "h3dp_base.json").write_text(json.dumps(
-        {"_comment": "base", "variant": None, "train": {"batch_size": 32, "num_workers": 0}, "horizon": 16, "lr": 1e-4}))
-    (tmp_path / "h3dp_mid.json").write_text(json.dumps(
-        {"extends": "h3dp_base", "variant": "mid", "train": {"batch_size": 8}, "lr": 3e-4}))
-    (tmp_path / "h3dp_leaf.json").write_text(json.dumps({"extends": "h3dp_mid", "variant": "leaf", "depth": 2}))
+    (tmp_path / "h3dp_base.json").write_text(
+        json.dumps(
+            {
+                "_comment": "base",
+                "variant": None,
+                "train": {"batch_size": 32, "num_workers": 0},
+                "horizon": 16,
+                "lr": 1e-4,
+            }
+        )
+    )
+    (tmp_path / "h3dp_mid.json").write_text(
+        json.dumps({"extends": "h3dp_base", "variant": "mid", "train": {"batch_size": 8}, "lr": 3e-4})
+    )
+    (tmp_path / "h3dp_leaf.json").write_text(
+        json.dumps({"extends": "h3dp_mid", "variant": "leaf", "depth": 2})
+    )
     leaf = load_preset_file(tmp_path / "h3dp_leaf.json")
     assert leaf.variant == "leaf" and leaf.label == "h3dp_leaf" and leaf.policy_type == "h3dp"
     # parent keys keep their order, overridden in place; new keys come last; train merged key by key
@@ -155,8 +225,12 @@ def test_preset_extends_merges_parent_then_child(tmp_path):
 
 def test_variant_presets_differ_from_their_base_only_where_they_say():
     """The shipped ablation presets resolve to their base's flags plus their own keys."""
-    for child, base in (("h3dp_cpu_no_layering", "h3dp_cpu"), ("3dfdp_cpu_flowdetach", "3dfdp_cpu"),
-                        ("3dfa_cpu_ddpm", "3dfa_cpu"), ("diffusion_cpu_ddpm100", "diffusion_cpu")):
+    for child, base in (
+        ("h3dp_cpu_no_layering", "h3dp_cpu"),
+        ("3dfdp_cpu_flowdetach", "3dfdp_cpu"),
+        ("3dfa_cpu_ddpm", "3dfa_cpu"),
+        ("diffusion_cpu_ddpm100", "diffusion_cpu"),
+    ):
         c, b = resolve_preset(child), resolve_preset(base)
         own = json.loads(c.path.read_text())
         changed = {k for k in c.policy_overrides if c.policy_overrides[k] != b.policy_overrides.get(k)}
@@ -167,12 +241,29 @@ def test_variant_presets_differ_from_their_base_only_where_they_say():
 def test_protocol_extends_overrides_the_parent_and_rejects_loops(tmp_path):
     from lerobot_flowpolicies.bench.cli import _parse
 
-    (tmp_path / "base.json").write_text(json.dumps(
-        {"name": "base", "env": "aloha_3d", "tasks": ["AlohaTransferCube-v0", "AlohaInsertion-v0"], "n_demos": 50,
-         "env_args": ["--env.control=ee"], "train_wall_s": 7200}))
-    (tmp_path / "child.json").write_text(json.dumps(
-        {"extends": "base", "_comment": "only what changes", "name": "child", "tasks": ["AlohaTransferCube-v0"],
-         "env_args": ["--env.control=ee", "--env.top_fovy=40"]}))
+    (tmp_path / "base.json").write_text(
+        json.dumps(
+            {
+                "name": "base",
+                "env": "aloha_3d",
+                "tasks": ["AlohaTransferCube-v0", "AlohaInsertion-v0"],
+                "n_demos": 50,
+                "env_args": ["--env.control=ee"],
+                "train_wall_s": 7200,
+            }
+        )
+    )
+    (tmp_path / "child.json").write_text(
+        json.dumps(
+            {
+                "extends": "base",
+                "_comment": "only what changes",
+                "name": "child",
+                "tasks": ["AlohaTransferCube-v0"],
+                "env_args": ["--env.control=ee", "--env.top_fovy=40"],
+            }
+        )
+    )
     cfg = _parse(RunConfig, [f"--config_path={tmp_path / 'child.json'}", "--n_demos=3"])
     assert cfg.name == "child" and cfg.env == "aloha_3d" and cfg.train_wall_s == 7200  # inherited
     assert cfg.tasks == ["AlohaTransferCube-v0"]  # lists are replaced, not appended
@@ -183,7 +274,9 @@ def test_protocol_extends_overrides_the_parent_and_rejects_loops(tmp_path):
     with pytest.raises(ValueError, match=r"protocol .*a\.json: 'extends' loops \(a -> b -> a\)"):
         _parse(RunConfig, [f"--config_path={tmp_path / 'a.json'}"])
     (tmp_path / "orphan.json").write_text(json.dumps({"extends": "cpu-nowhere"}))
-    with pytest.raises(FileNotFoundError, match=r"'extends' must name a protocol in .*found 'cpu-nowhere'; available: \["):
+    with pytest.raises(
+        FileNotFoundError, match=r"'extends' must name a protocol in .*found 'cpu-nowhere'; available: \["
+    ):
         _parse(RunConfig, [f"--config_path={tmp_path / 'orphan.json'}"])
 
 
@@ -217,31 +310,55 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
             assert cfg.eval_args == ["--policy.action_smoothing=0.3"] and cfg.policies == ["3dfa_cpu_fpn4"]
         if path.stem == "cpu-aloha-ee-continuous-dart-steady":  # the same training, ensembled + smoothed
             assert recording.expert_variant == "continuous" and cfg.policies == ["3dfa_cpu_fpn4"]
-            policy = draccus.parse(config_class=FlowMatchActor3DConfig,
-                                   args=["--" + a.removeprefix("--policy.") for a in cfg.eval_args])
-            assert (policy.temporal_ensemble_coeff, policy.n_action_steps, policy.action_smoothing) == (0.01, 4, 0.3)
-        if path.stem == "cpu-aloha-ee-continuous-dart-baselines":  # LeRobot's policies on the 3dfa rows' demos
+            policy = draccus.parse(
+                config_class=FlowMatchActor3DConfig,
+                args=["--" + a.removeprefix("--policy.") for a in cfg.eval_args],
+            )
+            assert (policy.temporal_ensemble_coeff, policy.n_action_steps, policy.action_smoothing) == (
+                0.01,
+                4,
+                0.3,
+            )
+        if (
+            path.stem == "cpu-aloha-ee-continuous-dart-baselines"
+        ):  # LeRobot's policies on the 3dfa rows' demos
             assert recording.expert_variant == "continuous" and recording.action_noise_std == 0.01
             assert env.control == "ee" and cfg.policies == ["act_cpu", "diffusion_cpu"] and not cfg.eval_args
         if path.stem == "cpu-aloha-ee-wrist":
             assert env.cameras == ["top", "right_wrist", "left_wrist"] and env.mocap_markers is False
             assert env.control == "ee" and cfg.policies == ["3dfa_cpu_nodropout"]
         if path.stem == "cpu-aloha-ee-topzoom":  # inherits everything else through cpu-aloha-ee-nomarkers
-            assert env.top_fovy == 40 and env.mocap_markers is False and cfg.n_demos == 50 and cfg.train_wall_s == 7200
+            assert (
+                env.top_fovy == 40
+                and env.mocap_markers is False
+                and cfg.n_demos == 50
+                and cfg.train_wall_s == 7200
+            )
 
 
 def test_select_input_features_drops_depth_and_is_channel_first():
     feats = {
         "observation.state": {"dtype": "float32", "shape": [4], "names": None},
         "observation.point_cloud": {"dtype": "float32", "shape": [1024, 6], "names": None},
-        "observation.images.corner2": {"dtype": "image", "shape": [128, 128, 3], "names": ["height", "width", "channels"]},
-        "observation.images.corner2_depth": {"dtype": "image", "shape": [128, 128, 1],
-                                             "names": ["height", "width", "channels"]},
+        "observation.images.corner2": {
+            "dtype": "image",
+            "shape": [128, 128, 3],
+            "names": ["height", "width", "channels"],
+        },
+        "observation.images.corner2_depth": {
+            "dtype": "image",
+            "shape": [128, 128, 1],
+            "names": ["height", "width", "channels"],
+        },
         "action": {"dtype": "float32", "shape": [4], "names": None},
     }
-    out = select_input_features(feats, ["observation.state", "observation.images.*"], ["observation.images.*_depth"])
-    assert out == {"observation.state": {"type": "STATE", "shape": [4]},
-                   "observation.images.corner2": {"type": "VISUAL", "shape": [3, 128, 128]}}
+    out = select_input_features(
+        feats, ["observation.state", "observation.images.*"], ["observation.images.*_depth"]
+    )
+    assert out == {
+        "observation.state": {"type": "STATE", "shape": [4]},
+        "observation.images.corner2": {"type": "VISUAL", "shape": [3, 128, 128]},
+    }
     with pytest.raises(ValueError, match="no dataset feature matches"):
         select_input_features(feats, ["observation.nothing"], [])
 
@@ -265,9 +382,18 @@ def test_plan_runs_is_the_cartesian_product_and_expands_groups():
 
 # -- resume ------------------------------------------------------------------------------------------
 def _cfg(tmp_path, **kw) -> RunConfig:
-    base = dict(name="t", policies=["diffusion_cpu"], tasks=["reach-v3", "button-press-v3"], seeds=[0],
-                n_demos=2, train_steps=5, n_eval_episodes=2, work_dir=tmp_path / "work",
-                results_dir=tmp_path / "results", report=False)
+    base = dict(
+        name="t",
+        policies=["diffusion_cpu"],
+        tasks=["reach-v3", "button-press-v3"],
+        seeds=[0],
+        n_demos=2,
+        train_steps=5,
+        n_eval_episodes=2,
+        work_dir=tmp_path / "work",
+        results_dir=tmp_path / "results",
+        report=False,
+    )
     base.update(kw)
     return RunConfig(**base)
 
@@ -276,8 +402,10 @@ def test_resume_skips_finished_runs_and_reruns_changed_or_forced(tmp_path, monke
     bench = Bench(_cfg(tmp_path), show_progress=False)
     runs = plan_runs(bench.cfg)
     done = runs[0]
-    write_result(success_row(task=done.task, protocol_key=json.loads(json.dumps(bench.protocol_key(done)))),
-                 bench.result_path(done))
+    write_result(
+        success_row(task=done.task, protocol_key=json.loads(json.dumps(bench.protocol_key(done)))),
+        bench.result_path(done),
+    )
     called = []
 
     def fake_run_one(self, run):
@@ -308,7 +436,9 @@ def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_pat
     name = bench.dataset_name(run.env, run.task)
     root = bench.work / "datasets" / name
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 100, "features": {}}))
+    (root / "meta" / "info.json").write_text(
+        json.dumps({"total_episodes": 2, "total_frames": 100, "features": {}})
+    )
     (bench.work / "datasets" / f"{name}.done.json").write_text(json.dumps({"command": "rec", "wall_s": 3.0}))
     ds = bench.ensure_dataset(run.env, run.task)
     assert ds.root == root and ds.record_command == "rec"
@@ -320,10 +450,15 @@ def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_pat
     (model / "model.safetensors").write_bytes(b"")
     (model.parent / "training_state").mkdir()
     (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
-    (run_dir / "train_done.json").write_text(json.dumps(
-        {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"], "commit": "0ldc0de"}))
+    (run_dir / "train_done.json").write_text(
+        json.dumps(
+            {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"], "commit": "0ldc0de"}
+        )
+    )
     out = bench.train(run, ds, run_dir)
-    assert out.checkpoint == model and out.steps == 5 and out.wall_s == 12.0 and out.checkpoints == [(5, model)]
+    assert (
+        out.checkpoint == model and out.steps == 5 and out.wall_s == 12.0 and out.checkpoints == [(5, model)]
+    )
     assert out.commit == "0ldc0de"  # a reused training keeps the commit it was trained at
 
 
@@ -337,8 +472,11 @@ def test_unmarked_dataset_is_moved_aside_and_recorded_again(tmp_path, monkeypatc
     def fake_run(cmd, log_path, **kw):
         seen.append(cmd)
         (root / "meta").mkdir(parents=True)
-        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}}))
+        (root / "meta" / "info.json").write_text(
+            json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}})
+        )
         from lerobot_flowpolicies.bench.subproc import CommandResult
+
         return CommandResult(0, 1.0, False, log_path)
 
     monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", fake_run)
@@ -383,7 +521,9 @@ def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch
         (root / "meta").mkdir(parents=True)
         if not contended.wait(timeout=60):  # a safety net (a lock that does not exclude), not a timing
             raise AssertionError("the second caller never reached the dataset lock")
-        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}}))
+        (root / "meta" / "info.json").write_text(
+            json.dumps({"total_episodes": 2, "total_frames": 9, "features": {}})
+        )
         return CommandResult(0, 1.0, False, log_path)
 
     monkeypatch.setattr(runner, "fcntl", ProbingFcntl)
@@ -410,8 +550,9 @@ def test_eval_seeds_must_not_overlap_demo_seeds(tmp_path):
     bench = Bench(_cfg(tmp_path, eval_seed_start=3, n_eval_episodes=5), show_progress=False)
     root = tmp_path / "ds"
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "flowpolicies_recording.json").write_text(json.dumps({"episode_seeds": [0, 1],
-                                                                          "rejected_seeds": [4]}))
+    (root / "meta" / "flowpolicies_recording.json").write_text(
+        json.dumps({"episode_seeds": [0, 1], "rejected_seeds": [4]})
+    )
     with pytest.raises(BenchError, match=r"eval seeds 3..7 overlap demo seeds \[4\]"):
         bench.check_seeds(Dataset(root, "local/x", {}, None, None))
 
@@ -421,7 +562,9 @@ def test_wall_clock_budget_sets_steps_from_calibration_and_falls_back_on_hard_st
     run falls back to the newest periodic checkpoint and is flagged stopped_early."""
     from lerobot_flowpolicies.bench.subproc import CommandResult
 
-    bench = Bench(_cfg(tmp_path, train_steps=None, train_wall_s=60, calibration_steps=10), show_progress=False)
+    bench = Bench(
+        _cfg(tmp_path, train_steps=None, train_wall_s=60, calibration_steps=10), show_progress=False
+    )
     run = plan_runs(bench.cfg)[0]
     ds = Dataset(tmp_path / "ds", "local/x", {"total_frames": 100, "features": {}}, None, None)
     run_dir = tmp_path / "run"
@@ -461,8 +604,14 @@ def test_fixed_step_count_of_a_preset_skips_calibration_and_watchdog(tmp_path, m
     count while an unlisted preset's key stays what it was before the field existed."""
     from lerobot_flowpolicies.bench.subproc import CommandResult
 
-    cfg = _cfg(tmp_path, train_steps=None, train_wall_s=1800, policies=["diffusion_cpu", "act_cpu"],
-               tasks=["reach-v3"], policy_train_steps={"diffusion_cpu": 250})
+    cfg = _cfg(
+        tmp_path,
+        train_steps=None,
+        train_wall_s=1800,
+        policies=["diffusion_cpu", "act_cpu"],
+        tasks=["reach-v3"],
+        policy_train_steps={"diffusion_cpu": 250},
+    )
     bench = Bench(cfg, show_progress=False)
     fixed, timed = plan_runs(bench.cfg)
     ds = Dataset(tmp_path / "ds", "local/x", {"total_frames": 100, "features": {}}, None, None)
@@ -491,20 +640,46 @@ def test_fixed_step_count_of_a_preset_skips_calibration_and_watchdog(tmp_path, m
 
 # -- tables, plots, README sections ------------------------------------------------------------------
 def _hand_made_results(root: Path) -> None:
-    for policy, rates in (("diffusion_cpu", {"reach-v3": (0.4, 0.6), "drawer-open-v3": (0.2, 0.2)}),
-                          ("3dfdp_cpu", {"reach-v3": (0.9, 1.0), "drawer-open-v3": (0.5, 0.7)})):
+    for policy, rates in (
+        ("diffusion_cpu", {"reach-v3": (0.4, 0.6), "drawer-open-v3": (0.2, 0.2)}),
+        ("3dfdp_cpu", {"reach-v3": (0.9, 1.0), "drawer-open-v3": (0.5, 0.7)}),
+    ):
         for task, (r0, r1) in rates.items():
             for seed, r in ((0, r0), (1, r1)):
-                curve = [{"step": 50, "success_rate": r / 2, "n_episodes": 10},
-                         {"step": 100, "success_rate": r, "n_episodes": 50}]
-                write_result(success_row(policy=policy.split("_")[0], policy_label=policy, task=task, seed=seed,
-                                         success_rate=r, curve=curve),
-                             root / f"cpu__{policy}__{task}__seed{seed}.json")
-    write_result(latency_row(baselines={"diffusion_cpu": {"chunk_ms_median": 100.0, "ratio_to_this": 2.0},
-                                        "diffusion_paper": {"chunk_ms_median": 900.0, "ratio_to_this": 18.0}}),
-                 root / "latency" / "a.json")
-    write_result(latency_row(policy="diffusion", policy_label="diffusion_cpu", chunk_ms_median=100.0,
-                             chunk_ms_p90=120.0, speedup=1.0), root / "latency" / "b.json")
+                curve = [
+                    {"step": 50, "success_rate": r / 2, "n_episodes": 10},
+                    {"step": 100, "success_rate": r, "n_episodes": 50},
+                ]
+                write_result(
+                    success_row(
+                        policy=policy.split("_")[0],
+                        policy_label=policy,
+                        task=task,
+                        seed=seed,
+                        success_rate=r,
+                        curve=curve,
+                    ),
+                    root / f"cpu__{policy}__{task}__seed{seed}.json",
+                )
+    write_result(
+        latency_row(
+            baselines={
+                "diffusion_cpu": {"chunk_ms_median": 100.0, "ratio_to_this": 2.0},
+                "diffusion_paper": {"chunk_ms_median": 900.0, "ratio_to_this": 18.0},
+            }
+        ),
+        root / "latency" / "a.json",
+    )
+    write_result(
+        latency_row(
+            policy="diffusion",
+            policy_label="diffusion_cpu",
+            chunk_ms_median=100.0,
+            chunk_ms_p90=120.0,
+            speedup=1.0,
+        ),
+        root / "latency" / "b.json",
+    )
 
 
 def test_tables_plots_and_readme_sections_from_hand_made_jsons(tmp_path):
@@ -512,16 +687,20 @@ def test_tables_plots_and_readme_sections_from_hand_made_jsons(tmp_path):
     _hand_made_results(results)
     (results / "notes.json").write_text('{"not": "a result"}')  # ignored: no kind
     readme = tmp_path / "README.md"
-    readme.write_text("# X\n\n## Results\n<!-- results:start -->\nold typed table\n<!-- results:end -->\n\n"
-                      "## Speed\n<!-- speed:start -->\n<!-- speed:end -->\ntail text\n")
+    readme.write_text(
+        "# X\n\n## Results\n<!-- results:start -->\nold typed table\n<!-- results:end -->\n\n"
+        "## Speed\n<!-- speed:start -->\n<!-- speed:end -->\ntail text\n"
+    )
     out = report.generate(results, readme=readme)
     table = (results / "README.md").read_text()
     # mean ± std over the two seeds, tasks sorted, mean column over tasks
     assert "| policy | drawer-open-v3 | reach-v3 | mean |" in table
     assert "| 3dfdp_cpu | 60.0 ± 14.1 | 95.0 ± 7.1 | 77.5 |" in table
     assert "| diffusion_cpu | 20.0 ± 0.0 | 50.0 ± 14.1 | 35.0 |" in table
-    assert ("| 3dfdp_cpu | cpu | 1 | 50.0 | 60.0 | 7.0 | diffusion_cpu (100.0 ms) | 2.00x | diffusion_paper 18.00x | "
-            "2.50 | 40.0 (32) |") in table
+    assert (
+        "| 3dfdp_cpu | cpu | 1 | 50.0 | 60.0 | 7.0 | diffusion_cpu (100.0 ms) | 2.00x | diffusion_paper 18.00x | "
+        "2.50 | 40.0 (32) |"
+    ) in table
     assert "| diffusion_cpu | cpu | 1 | 100.0 | 120.0 | 7.0 | diffusion_cpu (100.0 ms) | 1.00x | – |" in table
     for name in ("success_cpu_metaworld_3d.png", "curve_cpu_metaworld_3d.png", "latency_cpu.png"):
         assert (results / "plots" / name).stat().st_size > 1000
@@ -547,8 +726,12 @@ def test_readme_without_markers_is_left_alone(tmp_path):
 def test_report_cli_and_malformed_result_error(tmp_path):
     results = tmp_path / "results"
     _hand_made_results(results)
-    proc = subprocess.run([str(BIN / "flowpolicies-bench"), "report", f"--results_dir={results}", "--readme=",
-                           "--plots=false"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [str(BIN / "flowpolicies-bench"), "report", f"--results_dir={results}", "--readme=", "--plots=false"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "8 success rows, 2 latency rows" in proc.stdout
     bad = success_row()
@@ -565,20 +748,52 @@ def _protocol(protocols: Path, name: str, tasks: list[str]) -> None:
 
 def test_headline_takes_each_policys_best_preset_but_never_an_ablation(tmp_path):
     results, protocols = tmp_path / "results", tmp_path / "protocols"
-    _hand_made_results(results)  # 3dfdp_cpu: reach 95 (2 seeds), drawer 60 -> 77.5; diffusion_cpu: 50, 20 -> 35.0
+    _hand_made_results(
+        results
+    )  # 3dfdp_cpu: reach 95 (2 seeds), drawer 60 -> 77.5; diffusion_cpu: 50, 20 -> 35.0
     _protocol(protocols, "cpu", ["reach-v3", "drawer-open-v3"])
-    for label, task, rate in (("3dfdp_cpu_noflow", "reach-v3", 1.0), ("3dfdp_cpu_noflow", "drawer-open-v3", 1.0),
-                              ("3dfdp_cpu_flowdetach", "reach-v3", 1.0),  # better, but only 1 of the 2 tasks
-                              ("3dfdp_cpu", "button-press-v3", 0.0)):  # not a task of the protocol: left out
-        write_result(success_row(policy="3dfdp", policy_label=label, task=task, success_rate=rate),
-                     results / f"cpu__{label}__{task}.json")
-    for preset, label, policy, rate in (("cpu-aloha-a", "3dfa_cpu", "3dfa", 0.1), ("cpu-aloha-b", "3dfa_cpu_fpn4", "3dfa", 0.9),
-                                        ("cpu-aloha-b", "act_cpu", "act", 0.72), ("cpu-smoke-aloha", "act_cpu", "act", 1.0)):
-        write_result(success_row(policy=policy, policy_label=label, env="aloha_3d", task="AlohaTransferCube-v0",
-                                 preset=preset, success_rate=rate), results / f"{preset}__{label}.json")
-    write_result(success_row(policy="3dfdp", policy_label="3dfdp_cpu", task="button-press-v3", preset="quickstart",
-                             n_demos=5, n_eval_episodes=5, success_rate=0.4, train_steps=68, train_wall_s=600.0,
-                             created="2026-12-21T10:00:00+00:00"), results / "quickstart.json")
+    for label, task, rate in (
+        ("3dfdp_cpu_noflow", "reach-v3", 1.0),
+        ("3dfdp_cpu_noflow", "drawer-open-v3", 1.0),
+        ("3dfdp_cpu_flowdetach", "reach-v3", 1.0),  # better, but only 1 of the 2 tasks
+        ("3dfdp_cpu", "button-press-v3", 0.0),
+    ):  # not a task of the protocol: left out
+        write_result(
+            success_row(policy="3dfdp", policy_label=label, task=task, success_rate=rate),
+            results / f"cpu__{label}__{task}.json",
+        )
+    for preset, label, policy, rate in (
+        ("cpu-aloha-a", "3dfa_cpu", "3dfa", 0.1),
+        ("cpu-aloha-b", "3dfa_cpu_fpn4", "3dfa", 0.9),
+        ("cpu-aloha-b", "act_cpu", "act", 0.72),
+        ("cpu-smoke-aloha", "act_cpu", "act", 1.0),
+    ):
+        write_result(
+            success_row(
+                policy=policy,
+                policy_label=label,
+                env="aloha_3d",
+                task="AlohaTransferCube-v0",
+                preset=preset,
+                success_rate=rate,
+            ),
+            results / f"{preset}__{label}.json",
+        )
+    write_result(
+        success_row(
+            policy="3dfdp",
+            policy_label="3dfdp_cpu",
+            task="button-press-v3",
+            preset="quickstart",
+            n_demos=5,
+            n_eval_episodes=5,
+            success_rate=0.4,
+            train_steps=68,
+            train_wall_s=600.0,
+            created="2026-12-21T10:00:00+00:00",
+        ),
+        results / "quickstart.json",
+    )
     text = report.headline_section(load_results(results, "success"), "docs/results/README.md", protocols)
     assert "| policy | Meta-World `cpu` (2 tasks) | ALOHA TransferCube |" in text
     assert "| `3dfdp` | 77.5 (`3dfdp_cpu`) | – |" in text
@@ -586,9 +801,14 @@ def test_headline_takes_each_policys_best_preset_but_never_an_ablation(tmp_path)
     # the smoke protocol's 100% is a check of the machinery, not a result
     assert "| `act` (LeRobot) | – | 72.0 (`act_cpu`, `cpu-aloha-b`) |" in text
     assert "| `diffusion` (LeRobot) | 35.0 (`diffusion_cpu`) | – |" in text
-    assert "`cpu`: mean over 2 tasks (reach-v3, drawer-open-v3), 10 demos per task, 50 eval episodes per run" in text
-    assert ("Quickstart (`bash examples/quickstart.sh`, 2026-12-21): `3dfdp_cpu` on button-press-v3, 5 demos, "
-            "68 training steps in 600 s, 40% of 5 eval episodes.") in text
+    assert (
+        "`cpu`: mean over 2 tasks (reach-v3, drawer-open-v3), 10 demos per task, 50 eval episodes per run"
+        in text
+    )
+    assert (
+        "Quickstart (`bash examples/quickstart.sh`, 2026-12-21): `3dfdp_cpu` on button-press-v3, 5 demos, "
+        "68 training steps in 600 s, 40% of 5 eval episodes."
+    ) in text
     assert text.rstrip().endswith("[docs/results/README.md](docs/results/README.md).")
     # a protocol whose rows cover only part of its tasks says how many
     _protocol(protocols, "cpu", ["reach-v3", "drawer-open-v3", "faucet-open-v3"])
@@ -606,26 +826,56 @@ def test_headline_takes_each_policys_best_preset_but_never_an_ablation(tmp_path)
 def test_a_quickstart_row_is_reported_with_its_own_command_and_wall_time(tmp_path):
     """`flowpolicies-bench quickstart` has no protocol file: its row carries the command and the wall time."""
     results = tmp_path / "results"
-    quick = {"command": "flowpolicies-bench quickstart --task=faucet-open-v3", "wall_s": 1234.4, "reused": False,
-             "plot": "outputs/quickstart/quickstart.png"}
-    write_result(success_row(policy="3dfa", policy_label="3dfa_cpu", task="faucet-open-v3", preset="quickstart",
-                             n_eval_episodes=10, success_rate=0.7, train_steps=450, train_wall_s=900.0,
-                             created="2026-12-22T10:00:00+00:00", quickstart=quick), results / "quickstart.json")
+    quick = {
+        "command": "flowpolicies-bench quickstart --task=faucet-open-v3",
+        "wall_s": 1234.4,
+        "reused": False,
+        "plot": "outputs/quickstart/quickstart.png",
+    }
+    write_result(
+        success_row(
+            policy="3dfa",
+            policy_label="3dfa_cpu",
+            task="faucet-open-v3",
+            preset="quickstart",
+            n_eval_episodes=10,
+            success_rate=0.7,
+            train_steps=450,
+            train_wall_s=900.0,
+            created="2026-12-22T10:00:00+00:00",
+            quickstart=quick,
+        ),
+        results / "quickstart.json",
+    )
     write_result(success_row(), results / "cpu.json")
     rows = load_results(results, "success")
     lines = report.run_provenance_lines(rows)
     assert len(lines) == 2
-    assert lines[1] == ("- 3dfa_cpu / faucet-open-v3 / seed 0: 2026-12-22, 2-core Test CPU, commit abc1234, "
-                        "450 steps in 900 s, 1234 s end to end: `flowpolicies-bench quickstart --task=faucet-open-v3`")
+    assert lines[1] == (
+        "- 3dfa_cpu / faucet-open-v3 / seed 0: 2026-12-22, 2-core Test CPU, commit abc1234, "
+        "450 steps in 900 s, 1234 s end to end: `flowpolicies-bench quickstart --task=faucet-open-v3`"
+    )
     assert "configs/protocols/quickstart.json" not in "\n".join(lines)
-    assert lines[0].endswith("`flowpolicies-bench run --config_path=configs/protocols/cpu.json "
-                             "--policies='[diffusion_cpu]' --tasks='[reach-v3]' --seeds='[0]'`")
+    assert lines[0].endswith(
+        "`flowpolicies-bench run --config_path=configs/protocols/cpu.json "
+        "--policies='[diffusion_cpu]' --tasks='[reach-v3]' --seeds='[0]'`"
+    )
     text = report.headline_section(rows, None, None)
-    assert ("Quickstart (`bash examples/quickstart.sh`, 2026-12-22): `3dfa_cpu` on faucet-open-v3, 10 demos, "
-            "450 training steps in 900 s, 70% of 10 eval episodes (21 min end to end).") in text
+    assert (
+        "Quickstart (`bash examples/quickstart.sh`, 2026-12-22): `3dfa_cpu` on faucet-open-v3, 10 demos, "
+        "450 training steps in 900 s, 70% of 10 eval episodes (21 min end to end)."
+    ) in text
     # a reused run measured nothing: no end-to-end time
-    write_result(success_row(policy="3dfa", policy_label="3dfa_cpu", task="faucet-open-v3", preset="quickstart",
-                             quickstart={**quick, "wall_s": 3.0, "reused": True}), results / "quickstart.json")
+    write_result(
+        success_row(
+            policy="3dfa",
+            policy_label="3dfa_cpu",
+            task="faucet-open-v3",
+            preset="quickstart",
+            quickstart={**quick, "wall_s": 3.0, "reused": True},
+        ),
+        results / "quickstart.json",
+    )
     (line,) = [x for x in report.run_provenance_lines(load_results(results, "success")) if "quickstart" in x]
     assert "end to end" not in line and line.endswith("`flowpolicies-bench quickstart --task=faucet-open-v3`")
 
@@ -637,8 +887,12 @@ def test_the_report_reads_the_shipped_protocols():
     assert (report.PROTOCOLS_DIR / "cpu.json").exists()
 
 
-BREADTH = {"easy": ["coffee-button-v3", "lever-pull-v3"], "medium": ["basketball-v3", "hammer-v3", "peg-insert-side-v3"],
-           "hard": ["assembly-v3", "pick-out-of-hole-v3", "push-v3"], "very_hard": ["shelf-place-v3", "stick-pull-v3"]}
+BREADTH = {
+    "easy": ["coffee-button-v3", "lever-pull-v3"],
+    "medium": ["basketball-v3", "hammer-v3", "peg-insert-side-v3"],
+    "hard": ["assembly-v3", "pick-out-of-hole-v3", "push-v3"],
+    "very_hard": ["shelf-place-v3", "stick-pull-v3"],
+}
 
 
 def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_figures(tmp_path):
@@ -646,18 +900,31 @@ def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_fig
     _protocol(protocols, "cpu-breadth", [t for ts in BREADTH.values() for t in ts])
     # 3dfa_cpu: easy 100 / 50 -> 75.0; medium one task of three, 20; hard none; very hard 0 / 40 -> 20.0;
     # overall (1.0 + 0.5 + 0.2 + 0.0 + 0.4) / 5 = 42.0 over 5 of 10 tasks
-    for task, rate in (("coffee-button-v3", 1.0), ("lever-pull-v3", 0.5), ("basketball-v3", 0.2),
-                       ("shelf-place-v3", 0.0), ("stick-pull-v3", 0.4)):
-        write_result(success_row(policy="3dfa", policy_label="3dfa_cpu", task=task, preset="cpu-breadth", success_rate=rate),
-                     results / f"cpu-breadth__3dfa_cpu__metaworld_3d__{task}__seed0.json")
+    for task, rate in (
+        ("coffee-button-v3", 1.0),
+        ("lever-pull-v3", 0.5),
+        ("basketball-v3", 0.2),
+        ("shelf-place-v3", 0.0),
+        ("stick-pull-v3", 0.4),
+    ):
+        write_result(
+            success_row(
+                policy="3dfa", policy_label="3dfa_cpu", task=task, preset="cpu-breadth", success_rate=rate
+            ),
+            results / f"cpu-breadth__3dfa_cpu__metaworld_3d__{task}__seed0.json",
+        )
     # diffusion_cpu on two seeds of one hard task: (0.1 + 0.3) / 2 = 20.0
     for seed, rate in ((0, 0.1), (1, 0.3)):
-        write_result(success_row(task="push-v3", preset="cpu-breadth", seed=seed, success_rate=rate),
-                     results / f"cpu-breadth__diffusion_cpu__metaworld_3d__push-v3__seed{seed}.json")
+        write_result(
+            success_row(task="push-v3", preset="cpu-breadth", seed=seed, success_rate=rate),
+            results / f"cpu-breadth__diffusion_cpu__metaworld_3d__push-v3__seed{seed}.json",
+        )
     text = report.group_tables(load_results(results, "success"), protocols)
-    assert ("| policy | easy (2 of 28 tasks: coffee-button-v3, lever-pull-v3) | medium (3 of 11 tasks: basketball-v3, "
-            "hammer-v3, peg-insert-side-v3) | hard (3 of 6 tasks: assembly-v3, pick-out-of-hole-v3, push-v3) | "
-            "very_hard (2 of 5 tasks: shelf-place-v3, stick-pull-v3) | overall |") in text
+    assert (
+        "| policy | easy (2 of 28 tasks: coffee-button-v3, lever-pull-v3) | medium (3 of 11 tasks: basketball-v3, "
+        "hammer-v3, peg-insert-side-v3) | hard (3 of 6 tasks: assembly-v3, pick-out-of-hole-v3, push-v3) | "
+        "very_hard (2 of 5 tasks: shelf-place-v3, stick-pull-v3) | overall |"
+    ) in text
     assert "| 3dfa_cpu | 75.0 (2/2) | 20.0 (1/3) | – (0/3) | 20.0 (2/2) | 42.0 (5/10) |" in text
     assert "| diffusion_cpu | – (0/2) | – (0/3) | 20.0 (1/3) | – (0/2) | 20.0 (1/10) |" in text
     paper = "from the 3D FDP paper (GPU-scale training, every task of the group)"
@@ -672,15 +939,20 @@ def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_fig
     plots = {p.name for p in out["plots"]}
     assert {"groups_cpu-breadth_metaworld_3d.png", "success_cpu-breadth_metaworld_3d.png"} <= plots
     assert (results / "plots" / "groups_cpu-breadth_metaworld_3d.png").stat().st_size > 1000
-    assert "![groups_cpu-breadth_metaworld_3d](plots/groups_cpu-breadth_metaworld_3d.png)" in (results / "README.md").read_text()
+    assert (
+        "![groups_cpu-breadth_metaworld_3d](plots/groups_cpu-breadth_metaworld_3d.png)"
+        in (results / "README.md").read_text()
+    )
 
 
 def test_plots_put_ablations_in_their_own_figure_and_drop_stale_files(tmp_path):
     results, protocols = tmp_path / "results", tmp_path / "protocols"
     _hand_made_results(results)
     _protocol(protocols, "cpu", ["reach-v3", "drawer-open-v3"])
-    write_result(success_row(policy="3dfdp", policy_label="3dfdp_cpu_noflow", task="reach-v3", success_rate=1.0),
-                 results / "cpu__3dfdp_cpu_noflow__reach-v3.json")
+    write_result(
+        success_row(policy="3dfdp", policy_label="3dfdp_cpu_noflow", task="reach-v3", success_rate=1.0),
+        results / "cpu__3dfdp_cpu_noflow__reach-v3.json",
+    )
     (results / "plots").mkdir(parents=True)
     (results / "plots" / "success_gone_metaworld_3d.png").write_bytes(b"old")
     (results / "plots" / "diagram.png").write_bytes(b"not ours")
@@ -700,12 +972,21 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     repo_results = sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*"))
     results, work = tmp_path / "results", tmp_path / "work"
     args = [
-        str(BIN / "flowpolicies-bench"), "run", "--config_path=configs/protocols/cpu-smoke.json",
-        "--n_demos=1", "--train_steps=4", "--batch_size=4", "--log_freq=2", "--save_freq=2",
-        "--n_eval_episodes=1", "--curve_eval_episodes=0",
+        str(BIN / "flowpolicies-bench"),
+        "run",
+        "--config_path=configs/protocols/cpu-smoke.json",
+        "--n_demos=1",
+        "--train_steps=4",
+        "--batch_size=4",
+        "--log_freq=2",
+        "--save_freq=2",
+        "--n_eval_episodes=1",
+        "--curve_eval_episodes=0",
         '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
         '--record_args=["--flow_num_queries=16"]',
-        f"--results_dir={results}", f"--work_dir={work}", "--num_threads=1",
+        f"--results_dir={results}",
+        f"--work_dir={work}",
+        "--num_threads=1",
     ]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
@@ -714,9 +995,13 @@ def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
     row = rows[0]
     assert row["policy"] == "diffusion" and row["preset"] == "cpu-smoke" and row["train_steps"] == 4
     assert row["n_eval_episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0
-    assert row["commit"] == json.loads((work / "runs" / row["run_id"] / "train_done.json").read_text())["commit"]
+    assert (
+        row["commit"] == json.loads((work / "runs" / row["run_id"] / "train_done.json").read_text())["commit"]
+    )
     assert row["eval_seeds"][0] == 100000 and max(row["demo_seeds"]) < 100000
-    assert any("lerobot-train" in c for c in row["commands"]) and any("lerobot-eval" in c for c in row["commands"])
+    assert any("lerobot-train" in c for c in row["commands"]) and any(
+        "lerobot-eval" in c for c in row["commands"]
+    )
     assert "observation.point_cloud" not in row["dataset"]["train_columns"]
     assert (results / "README.md").read_text().count("diffusion_cpu") >= 2
     assert (results / "plots" / "success_cpu-smoke_metaworld_3d.png").exists()
@@ -752,27 +1037,57 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
 
     from lerobot_flowpolicies.bench.report import flow_error_lines, load_flow_errors
 
-    row = {"kind": "flow_error", "policy": "3dfdp", "variant": None, "policy_label": "3dfdp_cpu",
-           "config": "configs/policies/3dfdp_cpu.json", "task": "button-press-v3",
-           "flow_epe_mm": 2.4456, "zero_flow_epe_mm": 2.854, "frames": 181, "heldout_seeds": [200, 201],
-           "train_steps": 562, "created": "2026-12-13T18:00:00+00:00", "commit": "abcdef1234567",
-           "commands": ["/venv/bin/flowpolicies-record x", "flowpolicies-bench flow-error y"]}
+    row = {
+        "kind": "flow_error",
+        "policy": "3dfdp",
+        "variant": None,
+        "policy_label": "3dfdp_cpu",
+        "config": "configs/policies/3dfdp_cpu.json",
+        "task": "button-press-v3",
+        "flow_epe_mm": 2.4456,
+        "zero_flow_epe_mm": 2.854,
+        "frames": 181,
+        "heldout_seeds": [200, 201],
+        "train_steps": 562,
+        "created": "2026-12-13T18:00:00+00:00",
+        "commit": "abcdef1234567",
+        "commands": ["/venv/bin/flowpolicies-record x", "flowpolicies-bench flow-error y"],
+    }
     (tmp_path / "flow").mkdir()
     (tmp_path / "flow" / "f.json").write_text(json.dumps(row))
-    (tmp_path / "flow" / "g.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 1.0}))
-    (tmp_path / "flow" / "h.json").write_text(json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 2.0, "seed": 1,
-                                                         "action_l1_by_plan": {"predicted": 0.04, "ground_truth": 0.03,
-                                                                               "zero": 0.07}}))
+    (tmp_path / "flow" / "g.json").write_text(
+        json.dumps({**row, "task": "drawer-open-v3", "flow_epe_mm": 1.0})
+    )
+    (tmp_path / "flow" / "h.json").write_text(
+        json.dumps(
+            {
+                **row,
+                "task": "drawer-open-v3",
+                "flow_epe_mm": 2.0,
+                "seed": 1,
+                "action_l1_by_plan": {"predicted": 0.04, "ground_truth": 0.03, "zero": 0.07},
+            }
+        )
+    )
     (tmp_path / "other.json").write_text(json.dumps({"kind": "data_stack"}))
     rows = load_flow_errors(tmp_path)
     assert len(rows) == 3
     lines = flow_error_lines(rows)
     assert "| policy | button-press-v3 | drawer-open-v3 |" in lines
     assert "| 3dfdp_cpu | 2.45 (2.85) | 1.50 (2.85, mean of 2 training seeds) |" in lines
-    assert any(line.startswith("- 3dfdp_cpu / button-press-v3 / seed 0: 181 frames of seeds [200, 201], checkpoint "
-                               "after 562 steps") and line.endswith(": `flowpolicies-bench flow-error y`") for line in lines)
-    assert any(line.startswith("- 3dfdp_cpu / drawer-open-v3 / seed 1:") and "zero flow as the plan: 0.040 / 0.030 / 0.070"
-               in line for line in lines)
+    assert any(
+        line.startswith(
+            "- 3dfdp_cpu / button-press-v3 / seed 0: 181 frames of seeds [200, 201], checkpoint "
+            "after 562 steps"
+        )
+        and line.endswith(": `flowpolicies-bench flow-error y`")
+        for line in lines
+    )
+    assert any(
+        line.startswith("- 3dfdp_cpu / drawer-open-v3 / seed 1:")
+        and "zero flow as the plan: 0.040 / 0.030 / 0.070" in line
+        for line in lines
+    )
 
 
 @pytest.mark.slow
@@ -786,23 +1101,52 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
 
     results, work = tmp_path / "results", tmp_path / "work"
     common = [
-        "--config_path=configs/protocols/cpu-smoke.json", "--policies=[3dfdp_cpu]", "--n_demos=1",
+        "--config_path=configs/protocols/cpu-smoke.json",
+        "--policies=[3dfdp_cpu]",
+        "--n_demos=1",
         '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
-        '--record_args=["--flow_num_queries=16"]', '--train_args=["--policy.num_query_points=16"]',
-        f"--results_dir={results}", f"--work_dir={work}", "--num_threads=1",
+        '--record_args=["--flow_num_queries=16"]',
+        '--train_args=["--policy.num_query_points=16"]',
+        f"--results_dir={results}",
+        f"--work_dir={work}",
+        "--num_threads=1",
     ]
     bench = [str(BIN / "flowpolicies-bench")]
-    missing = subprocess.run([*bench, "flow-error", *common], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    missing = subprocess.run(
+        [*bench, "flow-error", *common], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT
+    )
     assert missing.returncode != 0
-    assert "no finished training" in missing.stderr and "train it first with `flowpolicies-bench run" in missing.stderr
+    assert (
+        "no finished training" in missing.stderr
+        and "train it first with `flowpolicies-bench run" in missing.stderr
+    )
 
-    run = [*bench, "run", *common, "--train_steps=2", "--batch_size=2", "--save_freq=0", "--n_eval_episodes=1",
-           "--curve_eval_episodes=0"]
+    run = [
+        *bench,
+        "run",
+        *common,
+        "--train_steps=2",
+        "--batch_size=2",
+        "--save_freq=0",
+        "--n_eval_episodes=1",
+        "--curve_eval_episodes=0",
+    ]
     proc = subprocess.run(run, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    proc = subprocess.run([*bench, "flow-error", *common, "--heldout_episodes=1", "--heldout_seed_start=300",
-                           "--plan_sources=true"],
-                          capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    proc = subprocess.run(
+        [
+            *bench,
+            "flow-error",
+            *common,
+            "--heldout_episodes=1",
+            "--heldout_seed_start=300",
+            "--plan_sources=true",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO_ROOT,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     (path,) = (results / "flow").glob("flow_error__*.json")
     row = json.loads(path.read_text())
@@ -812,12 +1156,16 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
     assert any("flowpolicies-record" in c and "--seed_start=300" in c for c in row["commands"])
     assert np.isfinite(row["flow_epe_mm"]) and row["flow_epe_mm"] > 0
     plans = row["action_l1_by_plan"]
-    assert sorted(plans) == ["ground_truth", "predicted", "zero"] and all(np.isfinite(v) and v > 0 for v in plans.values())
+    assert sorted(plans) == ["ground_truth", "predicted", "zero"] and all(
+        np.isfinite(v) and v > 0 for v in plans.values()
+    )
     assert len(set(plans.values())) == 3  # the plan really conditions the 2-step generator
 
     (heldout,) = [p for p in (work / "datasets").iterdir() if p.is_dir() and "_n1_s300" in p.name]
     frames = pd.concat(pd.read_parquet(f) for f in sorted((heldout / "data").glob("**/*.parquet")))
-    disp = np.stack([np.stack(list(map(np.stack, d))) for d in frames["observation.scene_flow.displacements"]])
+    disp = np.stack(
+        [np.stack(list(map(np.stack, d))) for d in frames["observation.scene_flow.displacements"]]
+    )
     valid = np.stack([np.stack(list(v)) for v in frames["observation.scene_flow.valid"]]).astype(float)
     zero_mm = 1000 * (np.linalg.norm(disp, axis=-1) * valid).sum() / valid.sum()
     assert row["zero_flow_epe_mm"] == pytest.approx(zero_mm, rel=1e-4)

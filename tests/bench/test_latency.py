@@ -32,10 +32,28 @@ class _RecordingPolicy:
 
 
 def _prepared(name, log, n_action_steps=4):
-    preset = PolicyPreset(spec=name, label=name, policy_type="x", variant=None, config=f"{name}.json",
-                          policy_overrides={}, train_overrides={})
-    return Prepared(preset, None, _RecordingPolicy(name, log, n_action_steps), None, lambda a: a, None,
-                    {1: [{"o": torch.zeros(1)}]}, {1: [1.0, 2.0]}, n_action_steps, 10, 10)
+    preset = PolicyPreset(
+        spec=name,
+        label=name,
+        policy_type="x",
+        variant=None,
+        config=f"{name}.json",
+        policy_overrides={},
+        train_overrides={},
+    )
+    return Prepared(
+        preset,
+        None,
+        _RecordingPolicy(name, log, n_action_steps),
+        None,
+        lambda a: a,
+        None,
+        {1: [{"o": torch.zeros(1)}]},
+        {1: [1.0, 2.0]},
+        n_action_steps,
+        10,
+        10,
+    )
 
 
 def test_policies_are_timed_round_robin_in_rotating_order():
@@ -53,16 +71,28 @@ def test_policies_are_timed_round_robin_in_rotating_order():
 @pytest.mark.slow
 def test_latency_cli_writes_rows_with_speedups_against_the_reference(tmp_path):
     args = [
-        str(BIN / "flowpolicies-bench"), "latency", "--policies=[3dfa_cpu]", "--baselines=[act_cpu]",
-        "--reference=act_cpu", "--task=button-press-v3", "--n_demos=1", "--warmup=1", "--iters=3",
-        "--train_iters=0", "--num_threads=1", "--devices=[cpu]",
+        str(BIN / "flowpolicies-bench"),
+        "latency",
+        "--policies=[3dfa_cpu]",
+        "--baselines=[act_cpu]",
+        "--reference=act_cpu",
+        "--task=button-press-v3",
+        "--n_demos=1",
+        "--warmup=1",
+        "--iters=3",
+        "--train_iters=0",
+        "--num_threads=1",
+        "--devices=[cpu]",
         '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
-        f"--results_dir={tmp_path / 'latency'}", f"--work_dir={tmp_path / 'work'}",
+        f"--results_dir={tmp_path / 'latency'}",
+        f"--work_dir={tmp_path / 'work'}",
     ]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    rows = {json.loads(p.read_text())["policy_label"]: json.loads(p.read_text())
-            for p in (tmp_path / "latency").glob("latency__*.json")}
+    rows = {
+        json.loads(p.read_text())["policy_label"]: json.loads(p.read_text())
+        for p in (tmp_path / "latency").glob("latency__*.json")
+    }
     assert sorted(rows) == ["3dfa_cpu", "act_cpu"]
     ours, ref = rows["3dfa_cpu"], rows["act_cpu"]
     assert ref["speedup"] == 1.0 and len(ours["chunk_ms_all"]) == 3

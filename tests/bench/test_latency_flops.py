@@ -49,7 +49,9 @@ def test_autocast_option_resolution_and_errors():
     assert lat.resolve_autocast("off", yes) is None
     assert lat.resolve_autocast("auto", yes) == "bf16" and lat.resolve_autocast("auto", no) is None
     assert lat.resolve_autocast("bf16", yes) == "bf16"
-    with pytest.raises(RuntimeError, match=r"--autocast=bf16: this CPU reports no native bf16 \(avx512_bf16=False"):
+    with pytest.raises(
+        RuntimeError, match=r"--autocast=bf16: this CPU reports no native bf16 \(avx512_bf16=False"
+    ):
         lat.resolve_autocast("bf16", no)
     with pytest.raises(ValueError, match="--autocast must be one of off, auto, bf16; got 'fp8'"):
         lat.resolve_autocast("fp8", yes)

@@ -48,6 +48,16 @@ def test_env_steps_are_interleaved_in_rotating_order_with_the_same_actions():
     log = []
     envs = {n: _LoggingEnv(n, log) for n in ("after", "before", "stock")}
     out = interleaved_steps(envs, [[0.0], [1.0], [2.0]], reference={"before": True})
-    assert [n for n, _ in log] == ["after", "before", "stock", "before", "stock", "after", "stock", "after", "before"]
+    assert [n for n, _ in log] == [
+        "after",
+        "before",
+        "stock",
+        "before",
+        "stock",
+        "after",
+        "stock",
+        "after",
+        "before",
+    ]
     assert [a for _, a in log] == [0.0] * 3 + [1.0] * 3 + [2.0] * 3
     assert set(out) == {"after", "before", "stock"} and all(v["mean_ms"] >= 0 for v in out.values())

@@ -27,7 +27,12 @@ def test_quickstart_trains_a_fixed_step_count_without_calibration(tmp_path):
     cfg = quickstart.run_config(q)
     bench = Bench(cfg)
     (run,) = plan_runs(cfg)
-    assert (run.preset.label, run.task, cfg.n_eval_episodes, cfg.eval_seed_start) == ("3dfa_cpu", "drawer-open-v3", 10, 100_000)
+    assert (run.preset.label, run.task, cfg.n_eval_episodes, cfg.eval_seed_start) == (
+        "3dfa_cpu",
+        "drawer-open-v3",
+        10,
+        100_000,
+    )
     assert cfg.train_wall_s is None and bench.wall_budget(run) is None
     assert bench.fixed_steps(run) == q.train_steps == 350
     assert cfg.record_workers == 2 and cfg.num_workers == 0
@@ -52,8 +57,14 @@ def test_quickstart_prints_rate_video_plot_and_writes_its_row(tmp_path, monkeypa
         (run_dir / "eval" / "videos" / "faucet-open-v3_0" / "eval_episode_0.mp4").write_bytes(b"\0")
         (run_dir / "eval" / "eval_info.json").write_text("{}")
         (run_dir / "train.log").write_text(LOG)
-        row = success_row(preset=self.cfg.name, policy="3dfa", success_rate=0.8, n_eval_episodes=10, train_steps=450,
-                          episode_successes=[True] * 8 + [False] * 2)
+        row = success_row(
+            preset=self.cfg.name,
+            policy="3dfa",
+            success_rate=0.8,
+            n_eval_episodes=10,
+            train_steps=450,
+            episode_successes=[True] * 8 + [False] * 2,
+        )
         self.results_dir.mkdir(parents=True, exist_ok=True)
         return row
 
@@ -80,7 +91,9 @@ def test_quickstart_prints_rate_video_plot_and_writes_its_row(tmp_path, monkeypa
     assert reused["quickstart"]["reused"] is True
 
     # --force=true starts over: the finished run is gone before run_one is called again
-    quickstart.run_quickstart(QuickstartConfig(output_dir=tmp_path / "qs", results_dir=tmp_path / "results",
-                                               force=True), ["--force=true"])
+    quickstart.run_quickstart(
+        QuickstartConfig(output_dir=tmp_path / "qs", results_dir=tmp_path / "results", force=True),
+        ["--force=true"],
+    )
     assert json.loads(Path(written["_path"]).read_text())["quickstart"]["reused"] is False
     assert calls == [("3dfa_cpu", False), ("3dfa_cpu", True), ("3dfa_cpu", False)]

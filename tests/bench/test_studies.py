@@ -25,9 +25,17 @@ def _no_subprocess(*a, **k):
 
 
 def _cfg(tmp_path, cls=FlowErrorConfig, **kw):
-    base = {"name": "t", "policies": ["3dfdp_cpu"], "tasks": ["reach-v3"], "seeds": [0], "n_demos": 2,
-            "n_eval_episodes": 2, "work_dir": tmp_path / "work", "results_dir": tmp_path / "results",
-            "report": False}
+    base = {
+        "name": "t",
+        "policies": ["3dfdp_cpu"],
+        "tasks": ["reach-v3"],
+        "seeds": [0],
+        "n_demos": 2,
+        "n_eval_episodes": 2,
+        "work_dir": tmp_path / "work",
+        "results_dir": tmp_path / "results",
+        "report": False,
+    }
     if cls is FlowErrorConfig:
         base.update(heldout_episodes=1, heldout_seed_start=200)
     return cls(**{**base, **kw})
@@ -48,8 +56,13 @@ def _recorded(bench: Bench, name: str, command: str, recording: dict) -> Path:
 def _trained(run_dir: Path, steps: int = 5) -> Path:
     model = run_dir / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
     model.mkdir(parents=True)
-    done = {"checkpoint": str(model), "steps": steps, "wall_s": 9.0, "commands": ["lerobot-train x"],
-            "commit": "c0"}
+    done = {
+        "checkpoint": str(model),
+        "steps": steps,
+        "wall_s": 9.0,
+        "commands": ["lerobot-train x"],
+        "commit": "c0",
+    }
     (run_dir / "train_done.json").write_text(json.dumps(done))
     return model
 
@@ -60,8 +73,16 @@ def test_held_out_episodes_are_named_and_recorded_like_a_bench_whose_demos_they_
     cfg = _cfg(tmp_path, dry_run=True)
     bench = Bench(cfg, show_progress=False)
     run = plan_runs(cfg)[0]
-    as_demos = Bench(RunConfig(**{**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(RunConfig)},
-                                  "n_demos": 1, "demo_seed_start": 200}), show_progress=False)
+    as_demos = Bench(
+        RunConfig(
+            **{
+                **{f.name: getattr(cfg, f.name) for f in dataclasses.fields(RunConfig)},
+                "n_demos": 1,
+                "demo_seed_start": 200,
+            }
+        ),
+        show_progress=False,
+    )
     name = bench.dataset_name(run.env, run.task, n_demos=1, seed_start=200)
     assert name == as_demos.dataset_name(run.env, run.task) == "metaworld_3d_reach-v3_n1_s200"
     assert bench.dataset_name(run.env, run.task) == "metaworld_3d_reach-v3_n2_s0"  # the demos: unchanged
@@ -104,8 +125,14 @@ def _measure_setup(tmp_path, monkeypatch, heldout_recording: dict):
 
     def fake_epe(checkpoint, root, repo_id, **kw):
         calls.append((checkpoint, root, repo_id, kw))
-        return {"frames": 7, "valid_entries": 70, "flow_epe_mm": 1.5, "zero_flow_epe_mm": 3.0,
-                "num_inference_steps": 10, "per_frame": [1.0] * 7}
+        return {
+            "frames": 7,
+            "valid_entries": 70,
+            "flow_epe_mm": 1.5,
+            "zero_flow_epe_mm": 3.0,
+            "num_inference_steps": 10,
+            "per_frame": [1.0] * 7,
+        }
 
     monkeypatch.setattr("lerobot_flowpolicies.tools.flow_eval.flow_endpoint_error", fake_epe)
     return flow_error, cfg, bench, run, calls
@@ -113,17 +140,26 @@ def _measure_setup(tmp_path, monkeypatch, heldout_recording: dict):
 
 def test_flow_error_measures_the_held_out_episodes_of_a_finished_run(tmp_path, monkeypatch):
     flow_error, cfg, bench, run, calls = _measure_setup(tmp_path, monkeypatch, {"episode_seeds": [200]})
-    with pytest.raises(BenchError, match=r"no finished training under .*/runs/t__3dfdp_cpu__metaworld_3d__"
-                                         r"reach-v3__seed0 .*train it first with `flowpolicies-bench run "
-                                         r"--config_path=configs/protocols/t.json "
-                                         r"--policies='\[3dfdp_cpu\]'"):
+    with pytest.raises(
+        BenchError,
+        match=r"no finished training under .*/runs/t__3dfdp_cpu__metaworld_3d__"
+        r"reach-v3__seed0 .*train it first with `flowpolicies-bench run "
+        r"--config_path=configs/protocols/t.json "
+        r"--policies='\[3dfdp_cpu\]'",
+    ):
         flow_error.measure(cfg, run, [])
     assert not calls
     model = _trained(bench.train_run_dir(run))
     row = flow_error.measure(cfg, run, ["--policies=[3dfdp_cpu]"])
     root = bench.work / "datasets" / "metaworld_3d_reach-v3_n1_s200"
-    assert calls == [(model, root, "local/metaworld_3d_reach-v3_n1_s200",
-                      {"batch_size": 32, "seed": 0, "device": "cpu", "plan_sources": False})]
+    assert calls == [
+        (
+            model,
+            root,
+            "local/metaworld_3d_reach-v3_n1_s200",
+            {"batch_size": 32, "seed": 0, "device": "cpu", "plan_sources": False},
+        )
+    ]
     assert row["kind"] == "flow_error" and row["dataset"] == "local/metaworld_3d_reach-v3_n1_s200"
     assert row["heldout_seeds"] == [200] and row["train_steps"] == 5 and row["run_id"] == run.run_id("t")
     measured = ("frames", "valid_entries", "flow_epe_mm", "zero_flow_epe_mm")
@@ -133,15 +169,20 @@ def test_flow_error_measures_the_held_out_episodes_of_a_finished_run(tmp_path, m
     assert row["trained_by"].endswith("results/t__3dfdp_cpu__metaworld_3d__reach-v3__seed0.json")
     validate_row(row)
     assert flow_error.flow_error_path(cfg, run) == (
-        tmp_path / "results" / "flow" / "flow_error__t__3dfdp_cpu__metaworld_3d__reach-v3__seed0.json")
+        tmp_path / "results" / "flow" / "flow_error__t__3dfdp_cpu__metaworld_3d__reach-v3__seed0.json"
+    )
 
 
 def test_flow_error_refuses_held_out_seeds_the_demos_tried(tmp_path, monkeypatch):
     flow_error, cfg, bench, run, calls = _measure_setup(
-        tmp_path, monkeypatch, {"episode_seeds": [200], "rejected_seeds": [1]})
+        tmp_path, monkeypatch, {"episode_seeds": [200], "rejected_seeds": [1]}
+    )
     _trained(bench.train_run_dir(run))
-    with pytest.raises(BenchError, match=r"held-out seeds \[1\] were also tried for the demos of .*"
-                                         r"metaworld_3d_reach-v3_n2_s0: raise --heldout_seed_start"):
+    with pytest.raises(
+        BenchError,
+        match=r"held-out seeds \[1\] were also tried for the demos of .*"
+        r"metaworld_3d_reach-v3_n2_s0: raise --heldout_seed_start",
+    ):
         flow_error.measure(cfg, run, [])
     assert not calls
 
@@ -153,8 +194,13 @@ def _study_imports(path: Path) -> list[tuple[str | None, str]]:
     for top in ast.parse(path.read_text()).body:
         where = top.name if isinstance(top, (ast.FunctionDef, ast.ClassDef)) else None
         for node in ast.walk(top):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             found += [(where, n) for n in names if n.startswith("lerobot_flowpolicies.studies")]
     return found
 
@@ -162,24 +208,28 @@ def _study_imports(path: Path) -> list[tuple[str | None, str]]:
 def test_the_harness_imports_no_study_but_the_cli_dispatch_of_flow_error():
     imports = {p.name: _study_imports(p) for p in sorted((PACKAGE / "bench").glob("*.py"))}
     assert {k: v for k, v in imports.items() if v} == {
-        "cli.py": [("cmd_flow_error", "lerobot_flowpolicies.studies.flow_error")]}
+        "cli.py": [("cmd_flow_error", "lerobot_flowpolicies.studies.flow_error")]
+    }
     # flow_error reaches the harness, not other studies
     assert _study_imports(PACKAGE / "studies" / "flow_error.py") == []
 
 
 def test_the_import_scan_finds_module_level_and_nested_imports(tmp_path):
     src = tmp_path / "m.py"
-    src.write_text("import lerobot_flowpolicies.studies.a\n"
-                   "def f():\n    if True:\n        from lerobot_flowpolicies.studies.b import x\n"
-                   "from lerobot_flowpolicies.bench import runner\n")
-    assert _study_imports(src) == [(None, "lerobot_flowpolicies.studies.a"),
-                                   ("f", "lerobot_flowpolicies.studies.b")]
+    src.write_text(
+        "import lerobot_flowpolicies.studies.a\n"
+        "def f():\n    if True:\n        from lerobot_flowpolicies.studies.b import x\n"
+        "from lerobot_flowpolicies.bench import runner\n"
+    )
+    assert _study_imports(src) == [
+        (None, "lerobot_flowpolicies.studies.a"),
+        ("f", "lerobot_flowpolicies.studies.b"),
+    ]
 
 
 def _has_main_entry(path: Path) -> bool:
     tree = ast.parse(path.read_text())
-    guard = any(isinstance(n, ast.If) and ast.unparse(n.test) == "__name__ == '__main__'"
-                for n in tree.body)
+    guard = any(isinstance(n, ast.If) and ast.unparse(n.test) == "__name__ == '__main__'" for n in tree.body)
     return guard and any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in tree.body)
 
 
@@ -188,18 +238,34 @@ def test_every_study_runs_as_python_dash_m_and_the_docs_name_existing_entries():
     # entry: the studies' shared set-up; flow_error: run by `flowpolicies-bench flow-error`
     without = {s for s in studies if not _has_main_entry(PACKAGE / "studies" / f"{s}.py")}
     assert without == {"entry", "flow_error"}
-    pages = [REPO_ROOT / "README.md", *sorted((REPO_ROOT / "docs").rglob("*.md")),
-             *sorted(REPO_ROOT.glob("examples/*"))]
+    pages = [
+        REPO_ROOT / "README.md",
+        *sorted((REPO_ROOT / "docs").rglob("*.md")),
+        *sorted(REPO_ROOT.glob("examples/*")),
+    ]
     command = re.compile(r"python -m (lerobot_flowpolicies(?:\.\w+)+)(?![\w.<])")  # not `studies.<name>`
     named = {m for page in pages if page.is_file() for m in command.findall(page.read_text())}
     assert {m for m in named if m.startswith("lerobot_flowpolicies.studies.")}, "the docs run no study?"
-    stale = sorted(m for m in named if not (REPO_ROOT / (m.replace(".", "/") + ".py")).is_file()
-                   or not _has_main_entry(REPO_ROOT / (m.replace(".", "/") + ".py")))
+    stale = sorted(
+        m
+        for m in named
+        if not (REPO_ROOT / (m.replace(".", "/") + ".py")).is_file()
+        or not _has_main_entry(REPO_ROOT / (m.replace(".", "/") + ".py"))
+    )
     assert not stale, f"docs run modules that do not exist or have no main: {stale}"
 
 
-@pytest.mark.parametrize("name", ["aloha_data_stack", "aloha_expert_acceptance", "data_stack", "env_profile",
-                                  "env_step_time", "model_profile"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "aloha_data_stack",
+        "aloha_expert_acceptance",
+        "data_stack",
+        "env_profile",
+        "env_step_time",
+        "model_profile",
+    ],
+)
 def test_a_studys_main_parses_its_flags_without_measuring(name, capsys):
     import importlib
 
@@ -242,8 +308,11 @@ def test_flow_label_accuracy_summarises_the_label_errors_of_the_first_episodes(m
     monkeypatch.setattr("lerobot_flowpolicies.data.flow_check.scene_flow_label_errors", fake)
     out = flow_label_accuracy(Path("r"), "local/x", 2)
     assert seen == [(Path("r"), "local/x", 0), (Path("r"), "local/x", 1)]
-    assert out == {"flow_points_checked": 3, "flow_error_median_mm": pytest.approx(1.5),
-                   "flow_within_2mm": pytest.approx(2 / 3)}
+    assert out == {
+        "flow_points_checked": 3,
+        "flow_error_median_mm": pytest.approx(1.5),
+        "flow_within_2mm": pytest.approx(2 / 3),
+    }
 
 
 def test_a_studys_command_and_report(tmp_path, capsys):

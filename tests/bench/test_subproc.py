@@ -34,13 +34,20 @@ def ignored_by_children(*signals: signal.Signals):
 
 
 def _sent(log: Path) -> list[str]:
-    return [line.rsplit(" ", 1)[-1] for line in log.read_text().splitlines() if line.startswith("[bench] deadline")]
+    return [
+        line.rsplit(" ", 1)[-1]
+        for line in log.read_text().splitlines()
+        if line.startswith("[bench] deadline")
+    ]
 
 
 def test_a_child_that_finishes_keeps_its_exit_code_and_output(tmp_path):
     log = tmp_path / "logs" / "ok.log"
-    res = run_command([sys.executable, "-S", "-c", "print('hello from the child'); raise SystemExit(3)"], log,
-                      deadline_s=600)
+    res = run_command(
+        [sys.executable, "-S", "-c", "print('hello from the child'); raise SystemExit(3)"],
+        log,
+        deadline_s=600,
+    )
     assert (res.returncode, res.interrupted, res.log_path) == (3, False, log)
     text = log.read_text()
     assert text.startswith(f"\n$ {sys.executable} -S -c ") and "hello from the child" in text
@@ -76,8 +83,14 @@ def test_the_whole_process_group_gets_the_signal(tmp_path):
     pid_file = tmp_path / "grandchild.pid"
     log = tmp_path / "group.log"
     with ignored_by_children(signal.SIGINT, signal.SIGTERM):  # only the last rung, SIGKILL, ends them
-        res = run_command(["sh", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], log, deadline_s=3, grace_s=0.5)
-    assert res.interrupted and res.returncode == -signal.SIGKILL and _sent(log) == ["SIGINT", "SIGTERM", "SIGKILL"]
+        res = run_command(
+            ["sh", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], log, deadline_s=3, grace_s=0.5
+        )
+    assert (
+        res.interrupted
+        and res.returncode == -signal.SIGKILL
+        and _sent(log) == ["SIGINT", "SIGTERM", "SIGKILL"]
+    )
     # the grandchild is gone, or at most a zombie waiting for its reaper: never still sleeping. SIGKILL
     # reaches it asynchronously, so give the kernel up to 10 s to act on it (a bound, not a timing check).
     stat = Path(f"/proc/{int(pid_file.read_text())}/stat")
@@ -136,13 +149,23 @@ def test_tqdm_counters_drive_the_progress_bar_and_lines_reach_the_callback(tmp_p
         "print('done')\n"
     )
     bar, lines = FakeBar(), []
-    res = run_command([sys.executable, "-S", "-c", code], tmp_path / "bar.log", progress=bar,
-                      progress_pattern=b"Training", on_line=lambda line, _t: lines.append(line))
+    res = run_command(
+        [sys.executable, "-S", "-c", code],
+        tmp_path / "bar.log",
+        progress=bar,
+        progress_pattern=b"Training",
+        on_line=lambda line, _t: lines.append(line),
+    )
     assert res.returncode == 0 and not res.interrupted
     assert (bar.total, bar.n, bar.resets) == (3, 3, [3])  # the eval bar's 7/9 does not match the pattern
     assert bar.refreshes == 3
-    assert lines == ["Training: 1/3 [00:01<00:00]", "Training: 2/3 [00:01<00:00]", "Training: 3/3 [00:01<00:00]",
-                     "Eval 7/9 [00:00]", "done"]
+    assert lines == [
+        "Training: 1/3 [00:01<00:00]",
+        "Training: 2/3 [00:01<00:00]",
+        "Training: 3/3 [00:01<00:00]",
+        "Eval 7/9 [00:00]",
+        "done",
+    ]
 
 
 def test_child_env_pins_threads_and_keeps_the_rest(monkeypatch):

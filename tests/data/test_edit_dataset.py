@@ -37,7 +37,10 @@ def frames(root: Path) -> dict[str, np.ndarray]:
     """Every data file's array columns and episode/frame indices, in (episode, frame) order."""
     tables = [pq.read_table(p) for p in sorted((root / "data").glob("**/*.parquet"))]
     cols = ("episode_index", "frame_index", *[c for c in ARRAY_COLUMNS if c in tables[0].column_names])
-    out = {c: np.concatenate([np.asarray(t.column(c).to_pylist(), dtype=np.float64) for t in tables]) for c in cols}
+    out = {
+        c: np.concatenate([np.asarray(t.column(c).to_pylist(), dtype=np.float64) for t in tables])
+        for c in cols
+    }
     order = np.lexsort((out["frame_index"], out["episode_index"]))
     return {c: v[order] for c, v in out.items()}
 
@@ -63,9 +66,13 @@ def frame_tasks(root: Path) -> list[str]:
     """Every frame's task string, in (episode, frame) order, through the data files' task_index."""
     tasks = pq.read_table(root / "meta" / "tasks.parquet").to_pandas()
     names = dict(zip(tasks["task_index"], tasks.index))
-    tables = [pq.read_table(p, columns=["episode_index", "frame_index", "task_index"])
-              for p in sorted((root / "data").glob("**/*.parquet"))]
-    rows = sorted((e, f, t) for tb in tables for e, f, t in zip(*(tb.column(c).to_pylist() for c in tb.column_names)))
+    tables = [
+        pq.read_table(p, columns=["episode_index", "frame_index", "task_index"])
+        for p in sorted((root / "data").glob("**/*.parquet"))
+    ]
+    rows = sorted(
+        (e, f, t) for tb in tables for e, f, t in zip(*(tb.column(c).to_pylist() for c in tb.column_names))
+    )
     return [names[t] for _, _, t in rows]
 
 
@@ -82,8 +89,13 @@ def edit_in_one_process(calls: list[list[str]]) -> None:
             sys.argv = ["lerobot-edit-dataset", *argv]
             main()
     """)
-    proc = subprocess.run([sys.executable, "-c", script, json.dumps(calls)], capture_output=True, text=True,
-                          timeout=900, env=dict(os.environ))
+    proc = subprocess.run(
+        [sys.executable, "-c", script, json.dumps(calls)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=dict(os.environ),
+    )
     assert proc.returncode == 0, proc.stderr[-6000:]
 
 
@@ -94,8 +106,13 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
     ds = ["--repo_id=local/mw_test", f"--root={src}"]
 
     # the console script itself once, then the other operations batched in one process
-    edit(*ds, "--new_repo_id=local/del", f"--new_root={tmp_path / 'del'}", "--operation.type=delete_episodes",
-         "--operation.episode_indices=[0]")
+    edit(
+        *ds,
+        "--new_repo_id=local/del",
+        f"--new_root={tmp_path / 'del'}",
+        "--operation.type=delete_episodes",
+        "--operation.episode_indices=[0]",
+    )
     renamed = episode(source, 1)
     renamed["episode_index"] = np.zeros_like(renamed["episode_index"])
     assert_same_frames(frames(tmp_path / "del"), renamed)
@@ -104,17 +121,42 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
     shutil.copytree(src, tasks_copy)
     # merge: two recordings of different lengths (2 episodes and 1) and tasks, what a multitask protocol merges;
     # upstream `datasets` concatenated their 3D columns only when the files had the same number of frames
-    edit_in_one_process([
-        [*ds, f"--new_root={tmp_path / 'split'}", "--operation.type=split", '--operation.splits={"a":[0],"b":[1]}'],
-        ["--repo_id=local/mw_test", f"--root={tasks_copy}", "--operation.type=modify_tasks",
-         "--operation.new_task=open the drawer"],
-        ["--new_repo_id=local/merged", f"--new_root={tmp_path / 'merged'}", "--operation.type=merge",
-         "--operation.repo_ids=[local/mw_test_tasks,local/mw_test_b]",
-         f"--operation.roots=[{tasks_copy},{tmp_path / 'split' / 'b'}]"],
-        [*ds, "--new_repo_id=local/removed", f"--new_root={tmp_path / 'removed'}", "--operation.type=remove_feature",
-         "--operation.feature_names=[observation.scene_flow.valid]"],
-        [*ds, "--new_repo_id=local/stats", f"--new_root={tmp_path / 'stats'}", "--operation.type=recompute_stats"],
-    ])
+    edit_in_one_process(
+        [
+            [
+                *ds,
+                f"--new_root={tmp_path / 'split'}",
+                "--operation.type=split",
+                '--operation.splits={"a":[0],"b":[1]}',
+            ],
+            [
+                "--repo_id=local/mw_test",
+                f"--root={tasks_copy}",
+                "--operation.type=modify_tasks",
+                "--operation.new_task=open the drawer",
+            ],
+            [
+                "--new_repo_id=local/merged",
+                f"--new_root={tmp_path / 'merged'}",
+                "--operation.type=merge",
+                "--operation.repo_ids=[local/mw_test_tasks,local/mw_test_b]",
+                f"--operation.roots=[{tasks_copy},{tmp_path / 'split' / 'b'}]",
+            ],
+            [
+                *ds,
+                "--new_repo_id=local/removed",
+                f"--new_root={tmp_path / 'removed'}",
+                "--operation.type=remove_feature",
+                "--operation.feature_names=[observation.scene_flow.valid]",
+            ],
+            [
+                *ds,
+                "--new_repo_id=local/stats",
+                f"--new_root={tmp_path / 'stats'}",
+                "--operation.type=recompute_stats",
+            ],
+        ]
+    )
 
     for name, ep in (("a", 0), ("b", 1)):
         part = episode(source, ep)
@@ -129,7 +171,9 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
     assert_same_frames(merged, want)
     np.testing.assert_array_equal(merged["episode_index"], want["episode_index"])
     assert frame_tasks(tmp_path / "merged") == (
-        ["open the drawer"] * int((source["episode_index"] < 2).sum()) + [original_task] * len(third["frame_index"]))
+        ["open the drawer"] * int((source["episode_index"] < 2).sum())
+        + [original_task] * len(third["frame_index"])
+    )
     removed = frames(tmp_path / "removed")
     assert "observation.scene_flow.valid" not in removed
     assert_same_frames(removed, source, [c for c in ARRAY_COLUMNS if c != "observation.scene_flow.valid"])
@@ -142,13 +186,18 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rewritten = LeRobotDataset("local/mw_test", root=tasks_copy)[5]  # a file pandas wrote loads as before
-    np.testing.assert_array_equal(rewritten["observation.point_cloud"].numpy(), source["observation.point_cloud"][5])
+    np.testing.assert_array_equal(
+        rewritten["observation.point_cloud"].numpy(), source["observation.point_cloud"][5]
+    )
     assert rewritten["task"] == "open the drawer"
     assert_same_frames(frames(tmp_path / "stats"), source)
     stats = json.loads((tmp_path / "stats" / "meta" / "stats.json").read_text())
     cloud = source["observation.point_cloud"].reshape(-1, 6)
-    np.testing.assert_allclose(np.asarray(stats["observation.point_cloud"]["max"]).reshape(-1, 6).max(axis=0),
-                               cloud.max(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(stats["observation.point_cloud"]["max"]).reshape(-1, 6).max(axis=0),
+        cloud.max(axis=0),
+        rtol=1e-6,
+    )
 
     out = edit(*ds, "--operation.type=info", "--operation.show_features=true")
     assert "Total episode: 2" in out and '"observation.scene_flow.displacements"' in out
@@ -156,12 +205,20 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
 
 def test_the_fix_is_on_at_interpreter_start_and_has_an_off_switch():
     """The .pth hook fixes `datasets` in processes that never import the plugin; the switch keeps upstream's."""
-    code = ("from datasets.features.features import PandasArrayExtensionDtype as D, PandasArrayExtensionArray as A\n"
-            "import _flowpolicies_startup as s; print(repr(D._metadata), s.concat_keeps_rows(A))")
+    code = (
+        "from datasets.features.features import PandasArrayExtensionDtype as D, PandasArrayExtensionArray as A\n"
+        "import _flowpolicies_startup as s; print(repr(D._metadata), s.concat_keeps_rows(A))"
+    )
 
     def fixed(**env) -> str:
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                              env={**os.environ, **env}, cwd="/")
+        proc = subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, **env},
+            cwd="/",
+        )
         return proc.stdout.strip()
 
     assert fixed() == "('value_type',) True"
@@ -202,8 +259,10 @@ def test_fixed_pandas_arrays_concatenate_parts_of_different_lengths():
 
     first = np.arange(1 * 4 * 3, dtype=np.float32).reshape(1, 4, 3)
     second = -np.arange(2 * 4 * 3, dtype=np.float32).reshape(2, 4, 3)
-    joined = pd.concat([pd.DataFrame({"cloud": pd.Series(PandasArrayExtensionArray(d))}) for d in (first, second)],
-                       ignore_index=True)
+    joined = pd.concat(
+        [pd.DataFrame({"cloud": pd.Series(PandasArrayExtensionArray(d))}) for d in (first, second)],
+        ignore_index=True,
+    )
     assert joined.shape == (3, 1)
     np.testing.assert_array_equal(np.asarray(joined["cloud"].array._data), np.concatenate([first, second]))
     np.testing.assert_array_equal(joined["cloud"][2], second[1])

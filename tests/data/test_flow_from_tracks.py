@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_flowpolicies.integration.keys import FLOW_DISPLACEMENTS, FLOW_QUERY_POINTS, FLOW_VALID
 from lerobot_flowpolicies.data.flow_from_tracks import TrackError, flow_labels_from_points, lift_tracks
+from lerobot_flowpolicies.integration.keys import FLOW_DISPLACEMENTS, FLOW_QUERY_POINTS, FLOW_VALID
 
 K = np.array([[10.0, 0.0, 2.0], [0.0, 20.0, 1.0], [0.0, 0.0, 1.0]])
 # world-from-camera: 90 degrees about z (camera x -> world y, camera y -> world -x), then t = (1, 2, 3)
@@ -17,12 +17,18 @@ def test_lift_tracks_hand_computed():
     depth = np.zeros((1, 3, 4))  # one frame, H=3, W=4
     depth[0, 1, 3] = 2.0
     depth[0, 2, 1] = 0.5
-    tracks = np.array([[[3.0, 1.0],    # pixel centre (3, 1), depth 2
-                        [1.4, 2.2],    # sub-pixel: depth of the nearest pixel (1, 2), position of (1.4, 2.2)
-                        [3.0, 1.0],    # the tracker says occluded
-                        [3.6, 1.0],    # rounds to u=4: outside the 4-pixel-wide image
-                        [0.0, 0.0],    # depth 0 there: no measurement
-                        [np.nan, 1.0]]])
+    tracks = np.array(
+        [
+            [
+                [3.0, 1.0],  # pixel centre (3, 1), depth 2
+                [1.4, 2.2],  # sub-pixel: depth of the nearest pixel (1, 2), position of (1.4, 2.2)
+                [3.0, 1.0],  # the tracker says occluded
+                [3.6, 1.0],  # rounds to u=4: outside the 4-pixel-wide image
+                [0.0, 0.0],  # depth 0 there: no measurement
+                [np.nan, 1.0],
+            ]
+        ]
+    )
     visible = np.array([[True, True, False, True, True, True]])
     points, known = lift_tracks(tracks, visible, depth, K, E)
     assert known.tolist() == [[True, True, False, False, False, False]]
@@ -44,12 +50,14 @@ def test_lift_tracks_rejects_mismatched_shapes():
 
 def test_flow_labels_layout_occlusion_and_padding_hand_computed():
     # 4 frames, 2 tracks; track 1 is lost at frame 2 and found again at frame 3
-    points = np.array([
-        [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
-        [[0.0, 0.1, 0.0], [1.0, 0.0, 0.2]],
-        [[0.0, 0.3, 0.0], [np.nan] * 3],
-        [[0.0, 0.6, 0.0], [1.0, 0.0, 0.9]],
-    ])
+    points = np.array(
+        [
+            [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+            [[0.0, 0.1, 0.0], [1.0, 0.0, 0.2]],
+            [[0.0, 0.3, 0.0], [np.nan] * 3],
+            [[0.0, 0.6, 0.0], [1.0, 0.0, 0.9]],
+        ]
+    )
     known = np.array([[True, True], [True, True], [True, False], [True, True]])
     out = flow_labels_from_points(points, known, num_queries=2, horizon=3)
     q, d, v = out[FLOW_QUERY_POINTS], out[FLOW_DISPLACEMENTS], out[FLOW_VALID]
@@ -76,9 +84,12 @@ def test_flow_labels_layout_occlusion_and_padding_hand_computed():
 
 def test_flow_labels_workspace_bounds_exclude_candidates():
     points = np.array([[[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], [[0.0, 0.0, 0.1], [5.0, 0.0, 0.0]]])
-    out = flow_labels_from_points(points, np.ones((2, 2), bool), num_queries=2, horizon=1,
-                                  bounds_min=[-1, -1, -1], bounds_max=[1, 1, 1])
-    np.testing.assert_allclose(out[FLOW_QUERY_POINTS][0], [[0, 0, 0], [0, 0, 0]])  # the far track is not a query
+    out = flow_labels_from_points(
+        points, np.ones((2, 2), bool), num_queries=2, horizon=1, bounds_min=[-1, -1, -1], bounds_max=[1, 1, 1]
+    )
+    np.testing.assert_allclose(
+        out[FLOW_QUERY_POINTS][0], [[0, 0, 0], [0, 0, 0]]
+    )  # the far track is not a query
     assert out[FLOW_VALID][0, 0].tolist() == [1, 0]
     with pytest.raises(TrackError, match="both bounds_min and bounds_max"):
         flow_labels_from_points(points, np.ones((2, 2), bool), bounds_min=[0, 0, 0])

@@ -30,7 +30,7 @@ def test_lerobot_loads_recorded_dataset(metaworld_dataset):
     assert item[keys.FLOW_DISPLACEMENTS].shape == (16, 100, 3)
     assert item[keys.FLOW_VALID].shape == (16, 100)
     rgb = item[keys.OBS_POINT_CLOUD][:, 3:]
-    assert 0.0 <= float(rgb.min()) and float(rgb.max()) <= 1.0
+    assert float(rgb.min()) >= 0.0 and float(rgb.max()) <= 1.0
     meta = json.loads((metaworld_dataset / "meta/flowpolicies_recording.json").read_text())
     assert len(meta["episode_seeds"]) == 2 and 0 < meta["acceptance_rate"] <= 1
 
@@ -59,9 +59,16 @@ def test_recorded_episode_regenerates_from_its_seed(metaworld_dataset):
 def test_unknown_task_fails_before_writing(tmp_path):
     root = tmp_path / "ds"
     proc = run_cli(
-        ["flowpolicies-record", "--env.type=metaworld_3d", "--env.task=drawer-opne-v3", "--num_episodes=1",
-         "--dataset.repo_id=local/bad", f"--dataset.root={root}"],
-        check=False, timeout=300,
+        [
+            "flowpolicies-record",
+            "--env.type=metaworld_3d",
+            "--env.task=drawer-opne-v3",
+            "--num_episodes=1",
+            "--dataset.repo_id=local/bad",
+            f"--dataset.root={root}",
+        ],
+        check=False,
+        timeout=300,
     )
     assert proc.returncode != 0
     assert "unknown Meta-World task or group 'drawer-opne-v3'" in proc.stderr
@@ -121,8 +128,11 @@ def test_action_noise_needs_absolute_ee_positions_and_fails_before_writing(tmp_p
         RecordConfig(action_noise_std=-0.01)
     cfg = RecordConfig(env=MetaWorld3DEnvConfig(task="reach-v3"), num_episodes=1, action_noise_std=0.01)
     cfg.dataset.root = str(tmp_path / "ds")
-    with pytest.raises(ValueError, match=r"action_noise_std=0.01 needs actions with absolute end-effector "
-                                         r"positions; metaworld_3d has none \(use aloha_3d --env.control=ee"):
+    with pytest.raises(
+        ValueError,
+        match=r"action_noise_std=0.01 needs actions with absolute end-effector "
+        r"positions; metaworld_3d has none \(use aloha_3d --env.control=ee",
+    ):
         record(cfg)
     assert not (tmp_path / "ds").exists()
 
@@ -134,15 +144,27 @@ def test_aloha_ee_recording_with_execution_noise_stores_clean_labels_and_replays
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_flowpolicies.data.experts import make_expert
-    from lerobot_flowpolicies.data.record import (RecordConfig, env_from_recording, executed_actions,
-                                                  load_recording_meta, record)
+    from lerobot_flowpolicies.data.record import (
+        RecordConfig,
+        env_from_recording,
+        executed_actions,
+        load_recording_meta,
+        record,
+    )
     from lerobot_flowpolicies.envs.configs import Aloha3DEnvConfig
 
-    env_cfg = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", image_height=16, image_width=16,
-                               num_points=32)
+    env_cfg = Aloha3DEnvConfig(
+        task="AlohaTransferCube-v0", control="ee", image_height=16, image_width=16, num_points=32
+    )
     root = tmp_path / "noisy"
-    cfg = RecordConfig(env=env_cfg, num_episodes=1, max_attempts=10, scene_flow=False, action_noise_std=0.01,
-                       expert_variant="continuous")
+    cfg = RecordConfig(
+        env=env_cfg,
+        num_episodes=1,
+        max_attempts=10,
+        scene_flow=False,
+        action_noise_std=0.01,
+        expert_variant="continuous",
+    )
     cfg.dataset.repo_id, cfg.dataset.root = "local/noisy", str(root)
     record(cfg)
     meta = load_recording_meta(root)
@@ -156,7 +178,9 @@ def test_aloha_ee_recording_with_execution_noise_stores_clean_labels_and_replays
     env.reset(seed=seed)
     expert.reset(env, seed)
     open_loop = [t for t in range(len(labels)) if not 220 <= t < 300]  # the expert's correct() is idle there
-    np.testing.assert_allclose(labels[open_loop], np.stack([expert.ee_action(env, t) for t in open_loop]), atol=1e-6)
+    np.testing.assert_allclose(
+        labels[open_loop], np.stack([expert.ee_action(env, t) for t in open_loop]), atol=1e-6
+    )
 
     executed = executed_actions(meta, env, seed, labels)
     dims = [0, 1, 2, 8, 9, 10]

@@ -13,10 +13,12 @@ def _pose(pos, rot):
 def test_labels_follow_a_rotating_and_translating_body():
     rz90 = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
     # body 1: identity at t=0, then rotated 90 deg about z and moved +1 in x at t=1; body 0 static world
-    poses = np.stack([
-        np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0, 0, 0], np.eye(3))]),
-        np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 0, 0], rz90)]),
-    ])
+    poses = np.stack(
+        [
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0, 0, 0], np.eye(3))]),
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 0, 0], rz90)]),
+        ]
+    )
     points = np.array([[1.0, 0.0, 0.0], [5.0, 5.0, 5.0], [2.0, 2.0, 0.0]])
     body_ids = np.array([1, 0, -1])
     disp, valid = sf.scene_flow_labels(points, body_ids, poses, t=0, horizon=3)
@@ -28,29 +30,37 @@ def test_labels_follow_a_rotating_and_translating_body():
 
 def test_tracked_points_follow_their_bodies_from_the_first_frame():
     rz90 = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
-    poses = np.stack([  # body 1: identity, then rotated 90 deg about z and moved +1 in x, then moved +1 in y too
-        np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0, 0, 0], np.eye(3))]),
-        np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 0, 0], rz90)]),
-        np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 1, 0], rz90)]),
-    ])
+    poses = np.stack(
+        [  # body 1: identity, then rotated 90 deg about z and moved +1 in x, then moved +1 in y too
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0, 0, 0], np.eye(3))]),
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 0, 0], rz90)]),
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([1, 1, 0], rz90)]),
+        ]
+    )
     points = np.array([[1.0, 0.0, 0.0], [5.0, 5.0, 5.0], [2.0, 2.0, 0.0]])
     track = sf.tracked_points(points, np.array([1, 0, -1]), poses)
     np.testing.assert_allclose(track[:, 0], [[1, 0, 0], [1, 1, 0], [1, 2, 0]], atol=1e-12)  # R(1,0,0) + x_b
     np.testing.assert_allclose(track[:, 1:], np.broadcast_to(points[1:], (3, 2, 3)), atol=1e-12)  # static
     # seen at frame 1 instead: the same trajectory from there on
-    np.testing.assert_allclose(sf.tracked_points(track[1], np.array([1, 0, -1]), poses, t0=1), track, atol=1e-12)
+    np.testing.assert_allclose(
+        sf.tracked_points(track[1], np.array([1, 0, -1]), poses, t0=1), track, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("mode", ["per_frame", "tracked"])
 def test_recorder_labels_with_per_frame_or_tracked_query_points(mode):
-    from lerobot_flowpolicies.integration import keys
     from lerobot_flowpolicies.data.record import _add_scene_flow
+    from lerobot_flowpolicies.integration import keys
 
     rng = np.random.default_rng(0)
     n, m, frames, horizon = 60, 8, 4, 3
     # body 1 (the first half of every cloud) moves +1 cm in x per frame; body 0 is static
-    poses = np.stack([np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0.01 * t, 0, 0], np.eye(3))])
-                      for t in range(frames + 1)])
+    poses = np.stack(
+        [
+            np.stack([_pose([0, 0, 0], np.eye(3)), _pose([0.01 * t, 0, 0], np.eye(3))])
+            for t in range(frames + 1)
+        ]
+    )
     base = rng.random((n, 6)).astype(np.float32)
     ids = np.array([1] * (n // 2) + [0] * (n // 2))
     episode, body_ids = [], []
@@ -70,7 +80,9 @@ def test_recorder_labels_with_per_frame_or_tracked_query_points(mode):
         if mode == "tracked":  # the first frame's points, moved with their body
             expected = first + np.where(on_body[:, None], [0.01 * t, 0, 0], 0.0)
         else:  # this frame's own FPS points
-            expected = episode[t][keys.OBS_POINT_CLOUD][sf.select_query_points(episode[t][keys.OBS_POINT_CLOUD], m), :3]
+            expected = episode[t][keys.OBS_POINT_CLOUD][
+                sf.select_query_points(episode[t][keys.OBS_POINT_CLOUD], m), :3
+            ]
         np.testing.assert_allclose(queries, expected, atol=1e-6)
         moving = np.isin(queries[:, 1:3], base[: n // 2, 1:3]).all(1)
         steps = min(horizon, frames - t)  # poses exist up to frame `frames`
@@ -101,5 +113,7 @@ def test_labels_match_fresh_ray_casts_on_recorded_episode(metaworld_dataset):
 def test_recorder_rejects_an_unknown_query_point_mode():
     from lerobot_flowpolicies.data.record import RecordConfig
 
-    with pytest.raises(ValueError, match=r"flow_query_points must be one of \('per_frame', 'tracked'\), got 'fps'"):
+    with pytest.raises(
+        ValueError, match=r"flow_query_points must be one of \('per_frame', 'tracked'\), got 'fps'"
+    ):
         RecordConfig(flow_query_points="fps")

@@ -5,8 +5,17 @@ from tests.conftest import run_cli
 
 @pytest.mark.slow
 def test_viz_writes_rrd_and_png(metaworld_dataset, tmp_path):
-    run_cli(["flowpolicies-viz", "--repo_id=local/mw_test", f"--root={metaworld_dataset}", "--episode=1",
-             "--snapshot_frame=3", f"--output_dir={tmp_path}"], timeout=600)
+    run_cli(
+        [
+            "flowpolicies-viz",
+            "--repo_id=local/mw_test",
+            f"--root={metaworld_dataset}",
+            "--episode=1",
+            "--snapshot_frame=3",
+            f"--output_dir={tmp_path}",
+        ],
+        timeout=600,
+    )
     rrd, png = tmp_path / "episode_1.rrd", tmp_path / "episode_1_frame_3.png"
     assert rrd.stat().st_size > 10_000
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -18,8 +27,17 @@ def test_viz_writes_rrd_and_png(metaworld_dataset, tmp_path):
 
 
 def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path):
-    proc = run_cli(["flowpolicies-viz", "--repo_id=local/mw_test", f"--root={metaworld_dataset}", "--episode=7",
-                    f"--output_dir={tmp_path}"], check=False, timeout=600)
+    proc = run_cli(
+        [
+            "flowpolicies-viz",
+            "--repo_id=local/mw_test",
+            f"--root={metaworld_dataset}",
+            "--episode=7",
+            f"--output_dir={tmp_path}",
+        ],
+        check=False,
+        timeout=600,
+    )
     assert proc.returncode != 0
     assert "episode 7 does not exist: local/mw_test has episodes 0..1" in proc.stderr
 
@@ -29,9 +47,14 @@ def test_viz_says_no_dataset_is_there(tmp_path):
     from lerobot_flowpolicies.tools.viz import check_local_dataset
 
     missing = tmp_path / "no_such_dataset"
-    proc = run_cli(["flowpolicies-viz", "--repo_id=local/x", f"--root={missing}", f"--output_dir={tmp_path}"],
-                   check=False, timeout=600)
+    proc = run_cli(
+        ["flowpolicies-viz", "--repo_id=local/x", f"--root={missing}", f"--output_dir={tmp_path}"],
+        check=False,
+        timeout=600,
+    )
     assert proc.returncode != 0
     assert f"--root={missing}: no such folder" in proc.stderr and "offline" not in proc.stderr.lower()
-    with pytest.raises(FileNotFoundError, match=f"--root={tmp_path} is not a LeRobot dataset: .*info.json does not exist"):
+    with pytest.raises(
+        FileNotFoundError, match=f"--root={tmp_path} is not a LeRobot dataset: .*info.json does not exist"
+    ):
         check_local_dataset("local/x", str(tmp_path))

@@ -10,16 +10,19 @@ SMALL = dict(image_height=48, image_width=64, num_points=128)
 
 @pytest.fixture(scope="module")
 def joint_env():
-    return Aloha3DEnvConfig(task="AlohaTransferCube-v0", cameras=["top", "left_wrist"], **SMALL).make_single_env(
-        segmentation=True
-    )
+    return Aloha3DEnvConfig(
+        task="AlohaTransferCube-v0", cameras=["top", "left_wrist"], **SMALL
+    ).make_single_env(segmentation=True)
 
 
 def test_observation_keys_shapes_dtypes(joint_env):
     obs, info = joint_env.reset(seed=0)
     assert info["is_success"] is False
     assert set(obs) == {
-        "pixels", "agent_pos", "point_cloud", "ee_pose",
+        "pixels",
+        "agent_pos",
+        "point_cloud",
+        "ee_pose",
         *(f"{k}.{c}" for k in ("depth", "intrinsics", "extrinsics") for c in ("top", "left_wrist")),
     }
     assert joint_env.observation_space.contains(obs)
@@ -42,7 +45,9 @@ def test_observation_keys_shapes_dtypes(joint_env):
     ids = joint_env.last_point_body_ids
     assert ids.shape == (128,) and ids.dtype == np.int64
     assert joint_env.model.body("box").id in set(ids.tolist())  # the cube is in the cropped cloud
-    np.testing.assert_array_equal(joint_env.render(), obs["pixels"]["top"])  # eval videos: the policy's frames
+    np.testing.assert_array_equal(
+        joint_env.render(), obs["pixels"]["top"]
+    )  # eval videos: the policy's frames
     assert "cube" in joint_env.task_description
 
 
@@ -88,7 +93,9 @@ def test_ee_control_tracks_a_target():
     for arm in range(2):
         err = np.linalg.norm(obs["ee_pose"][8 * arm : 8 * arm + 3] - target[8 * arm : 8 * arm + 3])
         assert err < 0.005, (arm, err)  # from 4-6 cm away
-        assert abs(np.dot(obs["ee_pose"][8 * arm + 3 : 8 * arm + 7], target[8 * arm + 3 : 8 * arm + 7])) > 0.999
+        assert (
+            abs(np.dot(obs["ee_pose"][8 * arm + 3 : 8 * arm + 7], target[8 * arm + 3 : 8 * arm + 7])) > 0.999
+        )
         assert obs["ee_pose"][8 * arm + 7] > 0.8  # opened
 
 
@@ -126,11 +133,14 @@ def test_mocap_markers_option_decides_whether_the_targets_are_drawn(markers):
     """Moving only the mocap targets (no physics step) changes the wrist view exactly when markers are drawn."""
     import mujoco
 
-    env = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", cameras=["right_wrist"], mocap_markers=markers,
-                           **SMALL).make_single_env()
+    env = Aloha3DEnvConfig(
+        task="AlohaTransferCube-v0", control="ee", cameras=["right_wrist"], mocap_markers=markers, **SMALL
+    ).make_single_env()
     obs, _ = env.reset(seed=0)
     before = obs["pixels"]["right_wrist"].copy()
-    np.testing.assert_array_equal(env._rig.render(env.data)["right_wrist"].rgb, before)  # re-rendering is exact
+    np.testing.assert_array_equal(
+        env._rig.render(env.data)["right_wrist"].rgb, before
+    )  # re-rendering is exact
     env.data.mocap_pos[:] += [0.0, 0.0, 0.03]
     mujoco.mj_forward(env.model, env.data)
     after = env._rig.render(env.data)["right_wrist"].rgb
@@ -145,10 +155,21 @@ def test_top_fovy_magnifies_the_cube_and_calibration_follows():
     """A narrower top view draws the cube larger; its pixels still lift to the cube's true top face."""
     sizes = {}
     for fovy in (None, 40.0):
-        env = Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", image_height=120, image_width=160,
-                               mocap_markers=False, top_fovy=fovy).make_single_env()
+        env = Aloha3DEnvConfig(
+            task="AlohaTransferCube-v0",
+            control="ee",
+            image_height=120,
+            image_width=160,
+            mocap_markers=False,
+            top_fovy=fovy,
+        ).make_single_env()
         obs, _ = env.reset(seed=0)
-        rgb, depth, k, ext = obs["pixels"]["top"], obs["depth.top"][..., 0], obs["intrinsics.top"], obs["extrinsics.top"]
+        rgb, depth, k, ext = (
+            obs["pixels"]["top"],
+            obs["depth.top"][..., 0],
+            obs["intrinsics.top"],
+            obs["extrinsics.top"],
+        )
         red = (rgb[..., 0] > 150) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60)
         v, u = np.nonzero(red)
         z = depth[v, u]
@@ -185,7 +206,10 @@ def test_bad_action_shape_and_unknown_task_messages(joint_env):
 def test_config_features_and_vector_env():
     cfg = Aloha3DEnvConfig(control="ee", **SMALL)
     assert cfg.features["action"].shape == (16,) and cfg.features["ee_pose"].shape == (16,)
-    assert cfg.features["agent_pos"].shape == (14,) and cfg.features_map["depth/top"] == "observation.images.top_depth"
+    assert (
+        cfg.features["agent_pos"].shape == (14,)
+        and cfg.features_map["depth/top"] == "observation.images.top_depth"
+    )
     envs = cfg.create_envs(n_envs=1)
     vec = envs["AlohaTransferCube-v0"][0]
     obs, _ = vec.reset(seed=[0])
@@ -250,10 +274,15 @@ def test_unknown_expert_variant_names_the_scripts():
     from lerobot_flowpolicies.data.experts import make_expert
     from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
 
-    with pytest.raises(ValueError, match=r"expert_variant='contnuous' is not a AlohaTransferCube-v0 script; "
-                                         r"available: \['default', 'continuous'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"expert_variant='contnuous' is not a AlohaTransferCube-v0 script; "
+        r"available: \['default', 'continuous'\]",
+    ):
         make_expert(Aloha3DEnvConfig(task="AlohaTransferCube-v0", control="ee", **SMALL), "contnuous")
     with pytest.raises(ValueError, match=r"available: \['default'\]"):
         make_expert(Aloha3DEnvConfig(task="AlohaInsertion-v0", control="ee", **SMALL), "continuous")
-    with pytest.raises(ValueError, match=r"expert_variant='continuous' is not a Meta-World script; available: \['default'\]"):
+    with pytest.raises(
+        ValueError, match=r"expert_variant='continuous' is not a Meta-World script; available: \['default'\]"
+    ):
         make_expert(MetaWorld3DEnvConfig(task="drawer-open-v3"), "continuous")

@@ -28,10 +28,13 @@ def test_endpoints_hand_computed():
 
 def test_normalise_unnormalise_round_trip_both_ways():
     x = np.linspace(-0.25, 1.25, 61)
-    np.testing.assert_allclose(normalize_gripper_position(unnormalize_gripper_position(x)), x, atol=1e-14, rtol=0)
+    np.testing.assert_allclose(
+        normalize_gripper_position(unnormalize_gripper_position(x)), x, atol=1e-14, rtol=0
+    )
     metres = np.linspace(0.0, 0.07, 71)
-    np.testing.assert_allclose(unnormalize_gripper_position(normalize_gripper_position(metres)), metres,
-                               atol=1e-16, rtol=0)
+    np.testing.assert_allclose(
+        unnormalize_gripper_position(normalize_gripper_position(metres)), metres, atol=1e-16, rtol=0
+    )
 
 
 def test_same_scale_as_gym_aloha():
@@ -39,25 +42,34 @@ def test_same_scale_as_gym_aloha():
     assert PUPPET_GRIPPER_POSITION_OPEN == constants.PUPPET_GRIPPER_POSITION_OPEN
     assert PUPPET_GRIPPER_POSITION_CLOSE == constants.PUPPET_GRIPPER_POSITION_CLOSE
     x = np.linspace(0.0, 1.0, 11)
-    np.testing.assert_array_equal(unnormalize_gripper_position(x), constants.unnormalize_puppet_gripper_position(x))
+    np.testing.assert_array_equal(
+        unnormalize_gripper_position(x), constants.unnormalize_puppet_gripper_position(x)
+    )
     m = unnormalize_gripper_position(x)
-    np.testing.assert_array_equal(normalize_gripper_position(m), constants.normalize_puppet_gripper_position(m))
+    np.testing.assert_array_equal(
+        normalize_gripper_position(m), constants.normalize_puppet_gripper_position(m)
+    )
 
 
 @pytest.mark.parametrize("control", ["joint", "ee"])
 def test_commanded_gripper_reaches_the_fingers_in_metres_and_reads_back(control):
     """An action's gripper values become the two finger actuators' targets (+g, -g in metres) and the env
     reports the same normalised command back."""
-    env = aloha_3d.Aloha3DEnv("AlohaTransferCube-v0", control=control, image_height=16, image_width=16,
-                              num_points=32)
+    env = aloha_3d.Aloha3DEnv(
+        "AlohaTransferCube-v0", control=control, image_height=16, image_width=16, num_points=32
+    )
     try:
         env.reset(seed=0)
         left, right = 0.25, 1.0
         if control == "joint":
-            action = np.concatenate([aloha_3d.START_ARM_POSE[:6], [left], aloha_3d.START_ARM_POSE[8:14], [right]])
+            action = np.concatenate(
+                [aloha_3d.START_ARM_POSE[:6], [left], aloha_3d.START_ARM_POSE[8:14], [right]]
+            )
             fingers = (6, 7, 14, 15)
         else:
-            action = np.concatenate([env.ee_pose()[:7], [left], env.ee_pose()[8:15], [right]]).astype(np.float64)
+            action = np.concatenate([env.ee_pose()[:7], [left], env.ee_pose()[8:15], [right]]).astype(
+                np.float64
+            )
             fingers = (0, 1, 2, 3)
         env.apply_action(action)
         ctrl = env._data.ctrl[list(fingers)]

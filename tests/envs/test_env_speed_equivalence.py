@@ -6,8 +6,8 @@ import contextlib
 import numpy as np
 import pytest
 
-from lerobot_flowpolicies.spatial import geometry as g
 from lerobot_flowpolicies.envs.configs import MetaWorld3DEnvConfig
+from lerobot_flowpolicies.spatial import geometry as g
 
 
 def _rollout(segmentation: bool, reference: bool, seeds=(0, 7), steps=4):

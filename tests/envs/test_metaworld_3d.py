@@ -19,7 +19,9 @@ def test_all_50_tasks_and_difficulty_groups():
 
 @pytest.fixture(scope="module")
 def env():
-    return MetaWorld3DEnvConfig(task="drawer-open-v3", image_height=64, image_width=64, num_points=256).make_single_env()
+    return MetaWorld3DEnvConfig(
+        task="drawer-open-v3", image_height=64, image_width=64, num_points=256
+    ).make_single_env()
 
 
 def test_observation_contract(env):
@@ -44,8 +46,9 @@ def test_video_frames_from_a_second_render_pass_leave_observations_alone():
     observations stay byte-identical to the default's, so switching the option cannot move a success rate."""
     kwargs = dict(task="drawer-open-v3", image_height=32, image_width=32, num_points=64)
     plain = MetaWorld3DEnvConfig(**kwargs).make_single_env()
-    drawn = MetaWorld3DEnvConfig(**kwargs, video_frames="render", visualization_height=48,
-                                 visualization_width=40).make_single_env()
+    drawn = MetaWorld3DEnvConfig(
+        **kwargs, video_frames="render", visualization_height=48, visualization_width=40
+    ).make_single_env()
     a, _ = plain.reset(seed=5)
     b, _ = drawn.reset(seed=5)
     action = np.array([0.3, -0.2, 0.1, 0.5], dtype=np.float32)
@@ -56,8 +59,11 @@ def test_video_frames_from_a_second_render_pass_leave_observations_alone():
         np.testing.assert_array_equal(a["pixels"]["corner2"], b["pixels"]["corner2"])
         a, *_ = plain.step(action)
         b, *_ = drawn.step(action)
-    with pytest.raises(ValueError, match=r"metaworld_3d --env.video_frames: expected one of \('observation', "
-                                         r"'render'\), got 'rgb'"):
+    with pytest.raises(
+        ValueError,
+        match=r"metaworld_3d --env.video_frames: expected one of \('observation', "
+        r"'render'\), got 'rgb'",
+    ):
         MetaWorld3DEnvConfig(task="drawer-open-v3", video_frames="rgb")
 
 
@@ -70,7 +76,7 @@ def test_hand_projects_onto_its_pixels(env):
     u, v = (k @ (cam[:3] / cam[2]))[:2]
     assert 0 <= u < 64 and 0 <= v < 64
     depth = obs["depth.corner2"][..., 0]
-    window = depth[max(int(v) - 3, 0): int(v) + 4, max(int(u) - 3, 0): int(u) + 4]
+    window = depth[max(int(v) - 3, 0) : int(v) + 4, max(int(u) - 3, 0) : int(u) + 4]
     assert np.abs(window - cam[2]).min() < 0.05  # some pixel near the tcp sees the gripper at that depth
 
 
@@ -90,7 +96,9 @@ def test_wrong_action_shape_is_a_clear_error(env):
 
 
 def test_config_features_and_vector_env():
-    cfg = MetaWorld3DEnvConfig(task="reach-v3", image_height=32, image_width=32, num_points=64, episode_length=5)
+    cfg = MetaWorld3DEnvConfig(
+        task="reach-v3", image_height=32, image_width=32, num_points=64, episode_length=5
+    )
     assert cfg.features_map["depth/corner2"] == "observation.images.corner2_depth"
     envs = cfg.create_envs(n_envs=1)
     vec = envs["reach-v3"][0]

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot.configs import FeatureType, PolicyFeature
 from torch import nn
 
 import lerobot_flowpolicies  # noqa: F401  (registers 3dfdp)
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_flowpolicies.integration.keys import (
     FLOW_DISPLACEMENTS,
     FLOW_QUERY_POINTS,
@@ -29,7 +29,9 @@ from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import
     advance_queries,
     snap_to_cloud,
 )
-from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import make_3dfdp_pre_post_processors
+from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import (
+    make_3dfdp_pre_post_processors,
+)
 from tests.conftest import optimizer_step
 
 REPO = Path(__file__).resolve().parents[2]
@@ -46,10 +48,21 @@ def small_config(**overrides) -> FlowDiffusion3DConfig:
             "observation.ee_pose": PolicyFeature(FeatureType.STATE, (8,)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-        num_query_points=M, query_knn=4, query_feature_dim=32, pointnet_hidden_dims=(16, 32, 64),
-        encoder_output_dim=16, state_mlp_dims=(16, 16), flow_transformer_dim=32, flow_transformer_layers=1,
-        flow_transformer_heads=4, plan_conv_channels=(16, 16), down_dims=(32, 64), diffusion_step_embed_dim=16,
-        n_groups=4, num_inference_steps=3, push_to_hub=False,
+        num_query_points=M,
+        query_knn=4,
+        query_feature_dim=32,
+        pointnet_hidden_dims=(16, 32, 64),
+        encoder_output_dim=16,
+        state_mlp_dims=(16, 16),
+        flow_transformer_dim=32,
+        flow_transformer_layers=1,
+        flow_transformer_heads=4,
+        plan_conv_channels=(16, 16),
+        down_dims=(32, 64),
+        diffusion_step_embed_dim=16,
+        n_groups=4,
+        num_inference_steps=3,
+        push_to_hub=False,
         prediction_type="sample",  # the 3dfdp_cpu presets' (the config default is the paper's epsilon)
     )
     kw.update(overrides)
@@ -72,7 +85,10 @@ def synthetic_batch(batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
 
 def obs_step(seed: int) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {OBS_STATE: torch.randn(1, STATE_DIM, generator=g), OBS_POINT_CLOUD: torch.rand(1, N_POINTS, 6, generator=g)}
+    return {
+        OBS_STATE: torch.randn(1, STATE_DIM, generator=g),
+        OBS_POINT_CLOUD: torch.rand(1, N_POINTS, 6, generator=g),
+    }
 
 
 # -- parts, hand computed -------------------------------------------------------------------
@@ -124,7 +140,9 @@ def test_plan_embedding_is_temporal_conv_then_global_average_pool():
     flow[0, 1, :, 2] = 2.0  # query 1 moves along z: time mean 2
     assert torch.allclose(enc(flow), torch.tensor([[1.5, 0.0, 1.0]]))
     # masked query is left out of the average; query order does not matter
-    assert torch.allclose(enc(flow, query_mask=torch.tensor([[True, False]])), torch.tensor([[3.0, 0.0, 0.0]]))
+    assert torch.allclose(
+        enc(flow, query_mask=torch.tensor([[True, False]])), torch.tensor([[3.0, 0.0, 0.0]])
+    )
     assert torch.allclose(enc(flow.flip(1)), enc(flow))
     # default layout: (B, M, T_f, 3) + xyz -> (B, C)
     full = PlanEncoder((64, 128), 3, include_query_xyz=True)
@@ -156,7 +174,9 @@ def test_flow_loss_is_l1_over_valid_entries_only():
 
 def test_the_default_is_the_papers_epsilon_prediction_for_both_denoisers():
     assert FlowDiffusion3DConfig().prediction_type == "epsilon"
-    cfg = small_config(prediction_type="epsilon", flow_normalization="constant", action_flow_source="ground_truth")
+    cfg = small_config(
+        prediction_type="epsilon", flow_normalization="constant", action_flow_source="ground_truth"
+    )
     policy = FlowDiffusion3DPolicy(cfg)
     assert policy.model.flow_scheduler.config.prediction_type == "epsilon"
     assert policy.model.action_scheduler.config.prediction_type == "epsilon"
@@ -189,20 +209,33 @@ def test_flow_targets_layout_scale_and_clipping():
 
 
 def test_flow_scale_from_dataset_stats_and_saved():
-    stats = {FLOW_DISPLACEMENTS: {"min": np.array([-0.12, -0.02, 0.0]), "max": np.array([0.01, 0.003, 0.001]),
-                                  "q01": np.array([-0.004, -0.008, 0.0]), "q99": np.array([0.002, 0.003, 0.001])}}
+    stats = {
+        FLOW_DISPLACEMENTS: {
+            "min": np.array([-0.12, -0.02, 0.0]),
+            "max": np.array([0.01, 0.003, 0.001]),
+            "q01": np.array([-0.004, -0.008, 0.0]),
+            "q99": np.array([0.002, 0.003, 0.001]),
+        }
+    }
     policy = FlowDiffusion3DPolicy(small_config(), dataset_stats=stats)  # quantile: 1.25 * 0.008
     assert policy.model.flow_scale.item() == pytest.approx(0.01)
     assert policy.ema.averaged.flow_scale.item() == pytest.approx(0.01)
     max_abs = FlowDiffusion3DPolicy(small_config(flow_normalization="max_abs"), dataset_stats=stats)
     assert max_abs.model.flow_scale.item() == pytest.approx(0.12)
     no_quantiles = {FLOW_DISPLACEMENTS: {k: stats[FLOW_DISPLACEMENTS][k] for k in ("min", "max")}}
-    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=no_quantiles).model.flow_scale.item() == pytest.approx(0.12)
+    assert FlowDiffusion3DPolicy(
+        small_config(), dataset_stats=no_quantiles
+    ).model.flow_scale.item() == pytest.approx(0.12)
     static = {FLOW_DISPLACEMENTS: {"min": np.zeros(3), "max": np.zeros(3)}}
-    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=static).model.flow_scale.item() == pytest.approx(1e-3)
-    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=None).model.flow_scale.item() == pytest.approx(0.01)
-    assert FlowDiffusion3DPolicy(small_config(flow_normalization="constant", flow_scale=0.05),
-                                 dataset_stats=stats).model.flow_scale.item() == pytest.approx(0.05)
+    assert FlowDiffusion3DPolicy(
+        small_config(), dataset_stats=static
+    ).model.flow_scale.item() == pytest.approx(1e-3)
+    assert FlowDiffusion3DPolicy(small_config(), dataset_stats=None).model.flow_scale.item() == pytest.approx(
+        0.01
+    )
+    assert FlowDiffusion3DPolicy(
+        small_config(flow_normalization="constant", flow_scale=0.05), dataset_stats=stats
+    ).model.flow_scale.item() == pytest.approx(0.05)
 
 
 def test_ema_decay_schedule_and_update():
@@ -210,7 +243,7 @@ def test_ema_decay_schedule_and_update():
     ema = policy.ema
     assert ema.decay() == 0.0  # updates 1 and 2 copy (update_after_step=1)
     ema.num_updates.fill_(11)
-    assert ema.decay() == pytest.approx(1 - 11 ** -0.75)
+    assert ema.decay() == pytest.approx(1 - 11**-0.75)
     ema.num_updates.fill_(10**9)
     assert ema.decay() == pytest.approx(0.9999)
     ema.num_updates.zero_()
@@ -238,22 +271,36 @@ def test_schedule_probability_ramps():
     for step, expected in [(0, 0.0), (10, 0.0), (20, 0.5), (30, 1.0), (99, 1.0)]:
         policy.num_updates.fill_(step)
         assert policy.predicted_flow_probability() == pytest.approx(expected)
-    assert FlowDiffusion3DPolicy(small_config(action_flow_source="predicted")).predicted_flow_probability() == 1.0
-    assert FlowDiffusion3DPolicy(small_config(action_flow_source="ground_truth")).predicted_flow_probability() == 0.0
+    assert (
+        FlowDiffusion3DPolicy(small_config(action_flow_source="predicted")).predicted_flow_probability()
+        == 1.0
+    )
+    assert (
+        FlowDiffusion3DPolicy(small_config(action_flow_source="ground_truth")).predicted_flow_probability()
+        == 0.0
+    )
 
 
 # -- training step ----------------------------------------------------------------------------
 @pytest.mark.parametrize("source", ["ground_truth", "predicted", "schedule"])
 def test_forward_backward_trains_every_branch(source):
     torch.manual_seed(0)
-    policy = FlowDiffusion3DPolicy(small_config(action_flow_source=source, flow_schedule_start_step=0,
-                                                flow_schedule_end_step=0))
+    policy = FlowDiffusion3DPolicy(
+        small_config(action_flow_source=source, flow_schedule_start_step=0, flow_schedule_end_step=0)
+    )
     assert sorted(policy.config.input_features) == [OBS_POINT_CLOUD, OBS_STATE]  # flow labels, ee_pose pruned
     policy.train()
     loss, info = policy.forward(synthetic_batch())
     assert torch.isfinite(loss) and {"flow_loss", "action_loss"} <= set(info)
     loss.backward()
-    for name in ("point_encoder", "state_mlp", "query_encoder", "flow_denoiser", "plan_encoder", "action_unet"):
+    for name in (
+        "point_encoder",
+        "state_mlp",
+        "query_encoder",
+        "flow_denoiser",
+        "plan_encoder",
+        "action_unet",
+    ):
         grads = [p.grad for p in getattr(policy.model, name).parameters() if p.grad is not None]
         assert grads and any(g.abs().sum() > 0 for g in grads), f"{name} gets no gradient"
     assert all(p.grad is None for p in policy.ema.averaged.parameters())
@@ -264,9 +311,14 @@ def test_forward_backward_trains_every_branch(source):
 @pytest.mark.parametrize("trains_encoder", [True, False])
 def test_flow_loss_gradient_into_shared_encoder_is_optional(trains_encoder):
     torch.manual_seed(0)
-    policy = FlowDiffusion3DPolicy(small_config(action_loss_weight=0.0, action_flow_source="ground_truth",
-                                                flow_loss_trains_encoder=trains_encoder))
-    with torch.no_grad():  # move off the zero-initialised modulation, which would block the global feature's gradient
+    policy = FlowDiffusion3DPolicy(
+        small_config(
+            action_loss_weight=0.0, action_flow_source="ground_truth", flow_loss_trains_encoder=trains_encoder
+        )
+    )
+    with (
+        torch.no_grad()
+    ):  # move off the zero-initialised modulation, which would block the global feature's gradient
         for param in policy.model.flow_denoiser.parameters():
             param.add_(0.01 * torch.randn_like(param))
     policy.train()
@@ -274,7 +326,9 @@ def test_flow_loss_gradient_into_shared_encoder_is_optional(trains_encoder):
     loss.backward()
 
     def grad_norm(name):
-        return sum(float(p.grad.abs().sum()) for p in getattr(policy.model, name).parameters() if p.grad is not None)
+        return sum(
+            float(p.grad.abs().sum()) for p in getattr(policy.model, name).parameters() if p.grad is not None
+        )
 
     assert grad_norm("query_encoder") > 0 and grad_norm("flow_denoiser") > 0
     for shared in ("point_encoder", "state_mlp"):
@@ -310,7 +364,9 @@ def test_select_action_queues_observations_and_chunks():
     original = policy.predict_action_chunk
 
     def counting(batch, **kw):
-        calls.append({k: torch.stack(list(q), dim=1).clone() for k, q in policy._queues.items() if k != "action"})
+        calls.append(
+            {k: torch.stack(list(q), dim=1).clone() for k, q in policy._queues.items() if k != "action"}
+        )
         return original(batch, **kw)
 
     policy.predict_action_chunk = counting
@@ -333,7 +389,9 @@ def test_select_action_queues_observations_and_chunks():
 def test_tracked_queries_move_by_their_executed_flow_and_snap_to_the_cloud():
     queries = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
     disp = torch.zeros(1, 4, 2, 3)  # (B, T_f, M, 3)
-    disp[0, :, 0, 0] = torch.tensor([0.1, 0.1, 0.1, 5.0])  # query 0 moves 0.1 a step in x; step 3 is not executed
+    disp[0, :, 0, 0] = torch.tensor(
+        [0.1, 0.1, 0.1, 5.0]
+    )  # query 0 moves 0.1 a step in x; step 3 is not executed
     disp[0, :, 1, 2] = 0.05
     moved = advance_queries(queries, disp, steps=3)
     assert torch.allclose(moved, torch.tensor([[[0.3, 0.0, 0.0], [1.0, 0.0, 0.15]]]))
@@ -361,7 +419,9 @@ def test_tracked_query_points_are_sampled_once_then_followed():
     assert len(seen) == 3 and seen[0] is None  # first chunk: FPS on the first frame
     for k in (1, 2):  # later chunks: the last chunk's queries, moved by its first 8 predicted steps, snapped
         cloud = obs_step(8 * k)[OBS_POINT_CLOUD][..., :3]
-        expected = snap_to_cloud(advance_queries(flows[k - 1]["query_points"], flows[k - 1]["displacements"], 8), cloud)
+        expected = snap_to_cloud(
+            advance_queries(flows[k - 1]["query_points"], flows[k - 1]["displacements"], 8), cloud
+        )
         assert torch.equal(seen[k], expected)
         assert torch.equal(flows[k]["query_points"], expected)
     policy.reset()
@@ -370,7 +430,9 @@ def test_tracked_query_points_are_sampled_once_then_followed():
     per_frame.eval()
     per_frame.select_action(obs_step(0))
     assert per_frame._tracked_queries is None
-    with pytest.raises(ValueError, match=r"query_points must be one of \('per_frame', 'tracked'\), got 'first'"):
+    with pytest.raises(
+        ValueError, match=r"query_points must be one of \('per_frame', 'tracked'\), got 'first'"
+    ):
         small_config(query_points="first")
 
 
@@ -379,13 +441,24 @@ def test_query_points_must_match_the_recording(recorded, tmp_path):
     from types import SimpleNamespace
 
     (tmp_path / "meta").mkdir()
-    (tmp_path / "meta" / "flowpolicies_recording.json").write_text(json.dumps({"flow_query_points": recorded}))
-    meta = SimpleNamespace(repo_id="local/x", root=tmp_path, features={k: {} for k in (
-        OBS_STATE, OBS_POINT_CLOUD, FLOW_QUERY_POINTS, FLOW_DISPLACEMENTS, FLOW_VALID, "action")})
+    (tmp_path / "meta" / "flowpolicies_recording.json").write_text(
+        json.dumps({"flow_query_points": recorded})
+    )
+    meta = SimpleNamespace(
+        repo_id="local/x",
+        root=tmp_path,
+        features={
+            k: {}
+            for k in (OBS_STATE, OBS_POINT_CLOUD, FLOW_QUERY_POINTS, FLOW_DISPLACEMENTS, FLOW_VALID, "action")
+        },
+    )
     FlowDiffusion3DPolicy(small_config(query_points=recorded), dataset_meta=meta)
     other = "tracked" if recorded == "per_frame" else "per_frame"
-    with pytest.raises(ValueError, match=rf"recorded with query points '{recorded}'.*--policy.query_points={recorded}"
-                                         rf".*--flow_query_points={other}"):
+    with pytest.raises(
+        ValueError,
+        match=rf"recorded with query points '{recorded}'.*--policy.query_points={recorded}"
+        rf".*--flow_query_points={other}",
+    ):
         FlowDiffusion3DPolicy(small_config(query_points=other), dataset_meta=meta)
 
 
@@ -408,8 +481,10 @@ def test_inference_uses_ema_weights():
 
 def test_save_pretrained_from_pretrained_same_actions(tmp_path):
     torch.manual_seed(0)
-    policy = FlowDiffusion3DPolicy(small_config(), dataset_stats={
-        FLOW_DISPLACEMENTS: {"min": np.full(3, -0.007), "max": np.full(3, 0.006)}})
+    policy = FlowDiffusion3DPolicy(
+        small_config(),
+        dataset_stats={FLOW_DISPLACEMENTS: {"min": np.full(3, -0.007), "max": np.full(3, 0.006)}},
+    )
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
     for _ in range(3):  # make online and EMA weights differ from the init
         optimizer_step(policy, synthetic_batch(), opt)
@@ -462,7 +537,10 @@ def test_dataset_without_flow_labels_fails_at_construction():
 @pytest.mark.parametrize(
     "cloud, match",
     [
-        (torch.rand(3, 2, N_POINTS), r"observation.point_cloud.*\(B, n_obs_steps, N, C\).*got shape \(3, 2, 128\)"),
+        (
+            torch.rand(3, 2, N_POINTS),
+            r"observation.point_cloud.*\(B, n_obs_steps, N, C\).*got shape \(3, 2, 128\)",
+        ),
         (torch.rand(3, 2, N_POINTS, 2), r"C >= 3.*got shape \(3, 2, 128, 2\)"),
         (torch.rand(3, 2, 5, 3), r"5 points, fewer than num_query_points=10"),
     ],
@@ -526,7 +604,12 @@ def test_processor_step_names_match_lerobot_overrides():
     pre, post = make_3dfdp_pre_post_processors(cfg, _stats())
     registered = {ProcessorStepRegistry.get(n): n for n in ProcessorStepRegistry.list()}
     pre_names = [registered[type(s)] for s in pre.steps]
-    for name in ("rename_observations_processor", "to_batch_processor", "device_processor", "normalizer_processor"):
+    for name in (
+        "rename_observations_processor",
+        "to_batch_processor",
+        "device_processor",
+        "normalizer_processor",
+    ):
         assert name in pre_names
     assert [registered[type(s)] for s in post.steps] == ["unnormalizer_processor", "device_processor"]
 
@@ -542,7 +625,9 @@ def test_point_cloud_built_from_depth_when_dataset_has_none():
             "observation.extrinsics.cam": PolicyFeature(FeatureType.STATE, (4, 4)),
             "observation.images.cam": PolicyFeature(FeatureType.VISUAL, (3, h, w)),
         },
-        num_points=N_POINTS, point_cloud_bounds_min=[-5.0, -5.0, 0.5], point_cloud_bounds_max=[5.0, 5.0, 1.5],
+        num_points=N_POINTS,
+        point_cloud_bounds_min=[-5.0, -5.0, 0.5],
+        point_cloud_bounds_max=[5.0, 5.0, 1.5],
     )
     policy = FlowDiffusion3DPolicy(cfg)
     assert cfg.point_cloud_cameras == ["cam"]
@@ -580,14 +665,16 @@ def test_flow_trajectories_and_renderers(tmp_path):
     assert traj.shape == (2, 4, 3)
     np.testing.assert_allclose(traj[0, :, 0], [0.0, 0.01, 0.02, 0.02])
     assert endpoint_error_mm(disp, np.zeros_like(disp), valid) == pytest.approx(10.0 * 2 / 4)
-    img = render_flow_quiver(q, disp, disp * 0.5, valid, point_cloud=np.random.rand(50, 3), path=tmp_path / "q.png",
-                             exaggerate=5.0)
+    img = render_flow_quiver(
+        q, disp, disp * 0.5, valid, point_cloud=np.random.rand(50, 3), path=tmp_path / "q.png", exaggerate=5.0
+    )
     assert img.ndim == 3 and img.shape[-1] == 3 and (tmp_path / "q.png").stat().st_size > 1000
     ext = np.eye(4)
     ext[:3, 3] = [0.05, 0.55, -1.0]  # camera 1.1 m behind the points, looking along +z
     k = np.array([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]])
-    img = render_flow_overlay(np.zeros((64, 64, 3), np.uint8), q, disp, k, ext, gt_displacements=disp,
-                              path=tmp_path / "o.png")
+    img = render_flow_overlay(
+        np.zeros((64, 64, 3), np.uint8), q, disp, k, ext, gt_displacements=disp, path=tmp_path / "o.png"
+    )
     assert (tmp_path / "o.png").is_file() and img.shape[-1] == 3
     from lerobot_flowpolicies.tools.flow_viz import write_flow_rrd
 
@@ -619,16 +706,23 @@ def test_cpu_presets_are_valid_config_overrides(name):
     # the preset at full size (1024 points, 100 queries) builds and trains one step
     cfg = FlowDiffusion3DConfig(
         device="cpu",
-        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
-                        OBS_POINT_CLOUD: PolicyFeature(FeatureType.STATE, (1024, 6))},
+        input_features={
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
+            OBS_POINT_CLOUD: PolicyFeature(FeatureType.STATE, (1024, 6)),
+        },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
         **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
     )
     policy = FlowDiffusion3DPolicy(cfg)
     cloud = torch.rand(2, 2, 1024, 6)
-    batch = {OBS_STATE: torch.randn(2, 2, 4), OBS_POINT_CLOUD: cloud, "action": torch.rand(2, 16, 4) * 2 - 1,
-             FLOW_QUERY_POINTS: cloud[:, :, :100, :3], FLOW_DISPLACEMENTS: torch.zeros(2, 2, 16, 100, 3),
-             FLOW_VALID: torch.ones(2, 2, 16, 100)}
+    batch = {
+        OBS_STATE: torch.randn(2, 2, 4),
+        OBS_POINT_CLOUD: cloud,
+        "action": torch.rand(2, 16, 4) * 2 - 1,
+        FLOW_QUERY_POINTS: cloud[:, :, :100, :3],
+        FLOW_DISPLACEMENTS: torch.zeros(2, 2, 16, 100, 3),
+        FLOW_VALID: torch.ones(2, 2, 16, 100),
+    }
     loss, info = policy.forward(batch)
     # the loss is the weighted sum of the denoisers' L1 terms (the flow term only with use_flow), each > 0
     assert torch.isfinite(loss) and info["action_loss"] > 0
@@ -641,7 +735,9 @@ def test_cpu_presets_are_valid_config_overrides(name):
     loss.backward()
     for name in ("flow_denoiser", "action_unet") if cfg.use_flow else ("action_unet",):
         grads = [p.grad for p in getattr(policy.model, name).parameters() if p.requires_grad]
-        assert all(g is not None and torch.isfinite(g).all() for g in grads), f"{name}: missing or non-finite grad"
+        assert all(g is not None and torch.isfinite(g).all() for g in grads), (
+            f"{name}: missing or non-finite grad"
+        )
         assert any(g.abs().sum() > 0 for g in grads), f"{name} gets no gradient"
 
 
@@ -655,8 +751,12 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "3dfdp" and sorted(cfg["input_features"]) == [OBS_POINT_CLOUD, OBS_STATE]
 
-    eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16"], tmp_path / "eval",
-                     f"--policy.flow_viz_dir={tmp_path / 'viz'}")
+    eval_one_episode(
+        ckpt,
+        [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=16"],
+        tmp_path / "eval",
+        f"--policy.flow_viz_dir={tmp_path / 'viz'}",
+    )
     assert list((tmp_path / "viz").glob("flow_*.png"))
 
     # reload and compare actions on a real dataset frame, same seed
@@ -682,7 +782,9 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
     # flow prediction error on a recorded episode (what the benchmark reports next to success)
     from lerobot_flowpolicies.tools.flow_eval import flow_endpoint_error
 
-    res = flow_endpoint_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], max_frames=8, batch_size=4)
+    res = flow_endpoint_error(
+        ckpt, metaworld_dataset, "local/mw_test", episodes=[1], max_frames=8, batch_size=4
+    )
     # the labels' side by hand from the recorded frames: the valid entries and the zero-motion baseline
     # (mean norm of the labelled displacements), which the predicted flow's error is read against
     episode_1 = LeRobotDataset("local/mw_test", root=metaworld_dataset, episodes=[1])

@@ -22,14 +22,20 @@ def no_renderer():
 def test_the_package_installs_tools_flow_viz_as_the_renderer(tmp_path):
     assert flow_viz_hook.flow_renderer() is _registry.render_policy_flow
     g = torch.Generator().manual_seed(0)
-    flow = {"query_points": torch.rand(2, 5, 3, generator=g),
-            "displacements": torch.rand(2, 4, 5, 3, generator=g) / 100,
-            "point_cloud": torch.rand(2, 50, 6, generator=g)}
+    flow = {
+        "query_points": torch.rand(2, 5, 3, generator=g),
+        "displacements": torch.rand(2, 4, 5, 3, generator=g) / 100,
+        "point_cloud": torch.rand(2, 50, 6, generator=g),
+    }
     img = flow_viz_hook.flow_renderer()(flow, tmp_path / "installed.png", "chunk 1")
     # what tools.flow_viz draws from batch element 0, pixel for pixel
-    expected = render_flow_quiver(flow["query_points"][0].numpy(), flow["displacements"][0].numpy(),
-                                  point_cloud=flow["point_cloud"][0, :, :3].numpy(),
-                                  path=tmp_path / "direct.png", title="chunk 1")
+    expected = render_flow_quiver(
+        flow["query_points"][0].numpy(),
+        flow["displacements"][0].numpy(),
+        point_cloud=flow["point_cloud"][0, :, :3].numpy(),
+        path=tmp_path / "direct.png",
+        title="chunk 1",
+    )
     assert (tmp_path / "installed.png").is_file()
     np.testing.assert_array_equal(img, expected)
 

@@ -11,8 +11,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers 3dfa)
 from lerobot_flowpolicies.integration import keys
-from lerobot_flowpolicies.spatial import geometry
 from lerobot_flowpolicies.nn.rotary3d import RotaryMultiheadAttention, RotaryPositionEncoding3D
+from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
     FlowMatchActor3DConfig,
     FlowMatchActorInputError,
@@ -26,7 +26,7 @@ from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor impo
     positions_to_step_deltas,
     rectified_flow_interpolate,
 )
-from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
+from lerobot_flowpolicies.spatial import geometry
 from tests.conftest import optimizer_step
 
 torch.set_num_threads(1)
@@ -52,9 +52,19 @@ def make_features(cams, ee_dim, h=H, calibration=True):
 
 def small_config(cams=("front",), ee_dim=8, action_dim=4, calibration=True, **kw):
     defaults = dict(
-        backbone="resnet18", backbone_num_stages=2, use_group_norm=True, embedding_dim=24, num_attn_heads=4,
-        num_cross_attn_layers=1, num_self_attn_layers=1, num_head_attn_layers=1, num_proprio_attn_layers=1,
-        horizon=4, n_action_steps=2, dropout=0.0, device="cpu",
+        backbone="resnet18",
+        backbone_num_stages=2,
+        use_group_norm=True,
+        embedding_dim=24,
+        num_attn_heads=4,
+        num_cross_attn_layers=1,
+        num_self_attn_layers=1,
+        num_head_attn_layers=1,
+        num_proprio_attn_layers=1,
+        horizon=4,
+        n_action_steps=2,
+        dropout=0.0,
+        device="cpu",
     )
     defaults.update(kw)
     cfg = FlowMatchActor3DConfig(**defaults)
@@ -84,14 +94,18 @@ def synthetic_batch(cams, b=2, nhist=3, horizon=4, ee_dim=8, action_dim=4, calib
             batch[keys.extrinsics_key(c)] = ext.expand(b, nhist, 4, 4).clone()
     ee = torch.rand(b, nhist, ee_dim, generator=g)
     for arm in range(ee_dim // 8):  # unit quaternions
-        ee[..., arm * 8 + 3: arm * 8 + 7] = torch.nn.functional.normalize(ee[..., arm * 8 + 3: arm * 8 + 7], dim=-1)
+        ee[..., arm * 8 + 3 : arm * 8 + 7] = torch.nn.functional.normalize(
+            ee[..., arm * 8 + 3 : arm * 8 + 7], dim=-1
+        )
     batch[keys.OBS_EE_POSE] = ee
     action = torch.rand(b, horizon, action_dim, generator=g) * 2 - 1
     if action_dim % 8 == 0 and action_dim != 4:
         for arm in range(action_dim // 8):
-            q = action[..., arm * 8 + 3: arm * 8 + 7]
+            q = action[..., arm * 8 + 3 : arm * 8 + 7]
             q = torch.nn.functional.normalize(q, dim=-1)
-            action[..., arm * 8 + 3: arm * 8 + 7] = torch.where(q[..., :1] < 0, -q, q)  # w >= 0 (the double cover)
+            action[..., arm * 8 + 3 : arm * 8 + 7] = torch.where(
+                q[..., :1] < 0, -q, q
+            )  # w >= 0 (the double cover)
             action[..., arm * 8 + 7] = action[..., arm * 8 + 7].abs()
     batch[keys.ACTION] = action
     batch["action_is_pad"] = torch.zeros(b, horizon, dtype=torch.bool)
@@ -187,8 +201,20 @@ def test_self_attention_stack_with_num_outputs_equals_slicing_the_full_output():
 # scene tokens
 # ---------------------------------------------------------------------------------------------
 def test_density_sampling_picks_isolated_tokens():
-    cluster = torch.tensor([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1], [0.05, 0.05], [0.05, 0.0],
-                            [0.0, 0.05], [0.1, 0.05], [0.05, 0.1], [0.02, 0.02]])
+    cluster = torch.tensor(
+        [
+            [0.0, 0.0],
+            [0.1, 0.0],
+            [0.0, 0.1],
+            [0.1, 0.1],
+            [0.05, 0.05],
+            [0.05, 0.0],
+            [0.0, 0.05],
+            [0.1, 0.05],
+            [0.05, 0.1],
+            [0.02, 0.02],
+        ]
+    )
     isolated = torch.tensor([[5.0, 5.0], [-4.0, 3.0]])
     feats = torch.cat([cluster[:4], isolated[:1], cluster[4:], isolated[1:]])[None]  # isolated at 4 and 11
     idx, mask = density_biased_sampling(feats, 2, k=3)
@@ -266,20 +292,26 @@ def test_delta_mode_tokens_sit_where_the_deltas_lead():
 
 def test_ee_quat_actions_round_trip_through_the_internal_trajectory():
     cfg = small_config(cams=("front", "wrist"), ee_dim=16, action_dim=16)
-    stats = {keys.ACTION: {"min": torch.tensor([-0.5, -0.5, 0.0, -1, -1, -1, -1, 0] * 2),
-                           "max": torch.tensor([0.5, 0.5, 0.6, 1, 1, 1, 1, 1.0] * 2)}}
+    stats = {
+        keys.ACTION: {
+            "min": torch.tensor([-0.5, -0.5, 0.0, -1, -1, -1, -1, 0] * 2),
+            "max": torch.tensor([0.5, 0.5, 0.6, 1, 1, 1, 1, 1.0] * 2),
+        }
+    }
     model = FlowMatchActor3DPolicy(cfg, dataset_stats=stats).model
     assert model.mode == "ee_quat" and model.num_arms == 2
     assert torch.allclose(model.pos_min, torch.tensor([-0.54, -0.54, -0.04]))  # 4 cm workspace margin
     action = synthetic_batch(("front",), ee_dim=16, action_dim=16)[keys.ACTION]
     action[..., 7] = action[..., 15] = 0.25
     for arm in range(2):  # inside the demonstrated box
-        action[..., arm * 8: arm * 8 + 2] *= 0.5
+        action[..., arm * 8 : arm * 8 + 2] *= 0.5
         action[..., arm * 8 + 2] = action[..., arm * 8 + 2].abs() * 0.6
     action[..., 0], action[..., 10] = -0.54, 0.64  # arm 0 x at the low bound, arm 1 z at the high bound
     traj, grip = model.actions_to_trajectory(action)
     assert traj.shape == (2, 4, 2, 9)
-    assert torch.allclose(traj[..., 0, 0], torch.tensor(-1.0)) and torch.allclose(traj[..., 1, 2], torch.tensor(1.0))
+    assert torch.allclose(traj[..., 0, 0], torch.tensor(-1.0)) and torch.allclose(
+        traj[..., 1, 2], torch.tensor(1.0)
+    )
     back = model.trajectory_to_actions(traj, torch.logit(grip))
     assert torch.allclose(back, action, atol=1e-5)
     # sampled positions beyond the box (+ margin) are clamped to it
@@ -290,17 +322,21 @@ def test_ee_quat_actions_round_trip_through_the_internal_trajectory():
 def test_relative_positions_are_offsets_from_the_end_effector_in_a_fixed_box():
     cfg = small_config(ee_dim=16, action_dim=16, relative_positions=True, relative_position_range=0.2)
     model = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(16)).model
-    assert torch.allclose(model.pos_min, torch.full((3,), -0.2)) and torch.allclose(model.pos_max, torch.full((3,), 0.2))
+    assert torch.allclose(model.pos_min, torch.full((3,), -0.2)) and torch.allclose(
+        model.pos_max, torch.full((3,), 0.2)
+    )
     action = synthetic_batch(("front",), ee_dim=16, action_dim=16)[keys.ACTION]
     ee_now = torch.tensor([[[0.1, 0.5, 0.2], [-0.1, 0.5, 0.3]], [[0.0, 0.0, 0.0], [0.3, 0.2, 0.1]]])
     for arm in range(2):  # within 15 cm of the gripper
-        action[..., arm * 8: arm * 8 + 3] = ee_now[:, None, arm] + 0.15 * action[..., arm * 8: arm * 8 + 3]
+        action[..., arm * 8 : arm * 8 + 3] = ee_now[:, None, arm] + 0.15 * action[..., arm * 8 : arm * 8 + 3]
     action[0, 1, 0:3] = torch.tensor([0.2, 0.4, 0.25])  # arm 0 is 10 cm, -10 cm, 5 cm from its gripper
     action[..., 10] = ee_now[:, None, 1, 2] + 0.3  # arm 1 goes 30 cm up: beyond the 20 cm box
     traj, grip = model.actions_to_trajectory(action, ee_now)
     assert torch.allclose(traj[0, 1, 0, :3], torch.tensor([0.5, -0.5, 0.25]), atol=1e-5)
     # tokens sit at the world points; outputs go back to them, offsets clamped to the box
-    assert torch.allclose(model.token_positions(traj, ee_now)[0, 1, 0], torch.tensor([0.2, 0.4, 0.25]), atol=1e-6)
+    assert torch.allclose(
+        model.token_positions(traj, ee_now)[0, 1, 0], torch.tensor([0.2, 0.4, 0.25]), atol=1e-6
+    )
     back = model.trajectory_to_actions(traj, torch.logit(grip), ee_now)
     assert torch.allclose(back[..., 10], ee_now[:, None, 1, 2] + 0.2, atol=1e-5)
     keep = [i for i in range(16) if i != 10]
@@ -313,25 +349,36 @@ def test_step_deltas_and_their_cumulative_sum_hand_computed():
     start = torch.tensor([[0.1, 0.2, 0.3]])
     positions = torch.tensor([[[0.11, 0.2, 0.3], [0.13, 0.19, 0.3], [0.13, 0.19, 0.32]]])
     deltas = positions_to_step_deltas(positions, start)
-    assert torch.allclose(deltas, torch.tensor([[[0.01, 0.0, 0.0], [0.02, -0.01, 0.0], [0.0, 0.0, 0.02]]]), atol=1e-6)
+    assert torch.allclose(
+        deltas, torch.tensor([[[0.01, 0.0, 0.0], [0.02, -0.01, 0.0], [0.0, 0.0, 0.02]]]), atol=1e-6
+    )
     assert torch.allclose(integrate_delta_positions(start, deltas, 1.0), positions, atol=1e-6)
     # per arm: (B, T, arms, 3) with a start per arm
     pos2 = torch.stack([positions, positions + 1.0], dim=2)
     start2 = torch.stack([start, start + 1.0], dim=1)
-    assert torch.allclose(positions_to_step_deltas(pos2, start2), torch.stack([deltas, deltas], dim=2), atol=1e-6)
+    assert torch.allclose(
+        positions_to_step_deltas(pos2, start2), torch.stack([deltas, deltas], dim=2), atol=1e-6
+    )
 
 
 def test_relative_deltas_are_the_authors_per_step_deltas_integrated_from_the_end_effector():
-    cfg = small_config(ee_dim=16, action_dim=16, relative_positions=True, relative_position_mode="deltas",
-                       relative_delta_range=0.02)
+    cfg = small_config(
+        ee_dim=16,
+        action_dim=16,
+        relative_positions=True,
+        relative_position_mode="deltas",
+        relative_delta_range=0.02,
+    )
     model = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(16)).model
-    assert torch.allclose(model.pos_min, torch.full((3,), -0.02)) and torch.allclose(model.pos_max, torch.full((3,), 0.02))
+    assert torch.allclose(model.pos_min, torch.full((3,), -0.02)) and torch.allclose(
+        model.pos_max, torch.full((3,), 0.02)
+    )
     ee_now = torch.tensor([[[0.1, 0.5, 0.2], [-0.1, 0.5, 0.3]]])
     action = synthetic_batch(("front",), b=1, ee_dim=16, action_dim=16)[keys.ACTION]  # (1, 4, 16)
     steps = torch.tensor([[0.01, 0.0, -0.005], [0.01, 0.002, 0.0], [0.0, 0.0, 0.0], [-0.02, 0.01, 0.004]])
     for arm in range(2):  # arm 1 moves the same way, mirrored in x
         sign = torch.tensor([1.0 if arm == 0 else -1.0, 1.0, 1.0])
-        action[0, :, arm * 8: arm * 8 + 3] = ee_now[0, arm] + torch.cumsum(steps * sign, dim=0)
+        action[0, :, arm * 8 : arm * 8 + 3] = ee_now[0, arm] + torch.cumsum(steps * sign, dim=0)
     traj, grip = model.actions_to_trajectory(action, ee_now)
     # what is denoised: each step's delta over the 2 cm box (0.01 m -> 0.5)
     expected = torch.tensor([[0.5, 0.0, -0.25], [0.5, 0.1, 0.0], [0.0, 0.0, 0.0], [-1.0, 0.5, 0.2]])
@@ -356,8 +403,12 @@ def test_relative_positions_make_the_actions_move_with_the_scene(relative):
     """Shifting cameras, end-effectors and demonstrations by one vector: with relative positions (either
     mode) the sampled chunk shifts by exactly that vector (3D relative attention sees the same geometry);
     in world coordinates it does not."""
-    cfg = small_config(ee_dim=16, action_dim=16, relative_positions=relative is not None,
-                       relative_position_mode=relative or "offsets")
+    cfg = small_config(
+        ee_dim=16,
+        action_dim=16,
+        relative_positions=relative is not None,
+        relative_position_mode=relative or "offsets",
+    )
     policy = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(16))
     batch = synthetic_batch(("front",), ee_dim=16, action_dim=16)
     policy.forward(batch)[0].backward()
@@ -369,13 +420,13 @@ def test_relative_positions_make_the_actions_move_with_the_scene(relative):
     moved[keys.extrinsics_key("front")][..., :3, 3] += shift
     moved[keys.OBS_EE_POSE] = batch[keys.OBS_EE_POSE].clone()
     for arm in range(2):
-        moved[keys.OBS_EE_POSE][..., arm * 8: arm * 8 + 3] += shift
+        moved[keys.OBS_EE_POSE][..., arm * 8 : arm * 8 + 3] += shift
     noise = torch.randn(2, cfg.horizon, 2, 9)
     before = policy.predict_action_chunk(batch, noise=noise)
     after = policy.predict_action_chunk(moved, noise=noise)
     expected = before.clone()
     for arm in range(2):
-        expected[..., arm * 8: arm * 8 + 3] += shift
+        expected[..., arm * 8 : arm * 8 + 3] += shift
     assert torch.allclose(after, expected, atol=1e-4) == (relative is not None)
 
 
@@ -383,12 +434,21 @@ def test_relative_positions_make_the_actions_move_with_the_scene(relative):
 # language (use_language)
 # ---------------------------------------------------------------------------------------------
 def test_instruction_tokens_are_hashed_words_hand_computed():
-    from lerobot_flowpolicies.policies.flowmatch_actor.language import instruction_words, tokenize_instructions
+    from lerobot_flowpolicies.policies.flowmatch_actor.language import (
+        instruction_words,
+        tokenize_instructions,
+    )
 
     assert instruction_words("Open the drawer!") == ["open", "the", "drawer"]
     # vocab 10: ids 2 + crc32(word) % 8; crc32("open") = 2758837156, "the" = 1011183078, "drawer" = 3574611457
-    ids, pad = tokenize_instructions(["Open the drawer!", "", "press the button"], vocab_size=10, max_tokens=3)
-    assert ids.tolist() == [[1, 6, 8], [1, 0, 0], [1, 7, 8]]  # start token, words; cut at 3; "" is the start only
+    ids, pad = tokenize_instructions(
+        ["Open the drawer!", "", "press the button"], vocab_size=10, max_tokens=3
+    )
+    assert ids.tolist() == [
+        [1, 6, 8],
+        [1, 0, 0],
+        [1, 7, 8],
+    ]  # start token, words; cut at 3; "" is the start only
     assert pad.tolist() == [[False, False, False], [False, True, True], [False, False, False]]
 
 
@@ -404,18 +464,29 @@ def test_language_conditioning_separates_tasks_and_trains_its_encoder():
     batch["task"] = ["Open the drawer", "Press the button"]
     loss, _ = policy.forward(batch)
     loss.backward()
-    for module in (policy.model.instruction_encoder, policy.model.scene_language_attn, policy.model.traj_language_attn):
-        assert all(p.grad is not None and p.grad.abs().sum() > 0 for n, p in module.named_parameters()
-                   if "position" not in n), type(module).__name__
+    for module in (
+        policy.model.instruction_encoder,
+        policy.model.scene_language_attn,
+        policy.model.traj_language_attn,
+    ):
+        assert all(
+            p.grad is not None and p.grad.abs().sum() > 0
+            for n, p in module.named_parameters()
+            if "position" not in n
+        ), type(module).__name__
     policy.eval()
     noise = torch.randn(2, 4, 1, 3)
     same = dict(batch, task=["Open the drawer", "Open the drawer"])
     other = dict(batch, task=["Press the button", "Press the button"])
     a, b = policy.predict_action_chunk(same, noise=noise), policy.predict_action_chunk(other, noise=noise)
     assert not torch.allclose(a, b, atol=1e-4)  # the instruction changes the chunk
-    torch.testing.assert_close(policy.predict_action_chunk(same, noise=noise), a)  # and the same one gives the same
+    torch.testing.assert_close(
+        policy.predict_action_chunk(same, noise=noise), a
+    )  # and the same one gives the same
     # one string for the whole batch (an unbatched frame) is the same as repeating it
-    torch.testing.assert_close(policy.predict_action_chunk(dict(batch, task="Open the drawer"), noise=noise), a)
+    torch.testing.assert_close(
+        policy.predict_action_chunk(dict(batch, task="Open the drawer"), noise=noise), a
+    )
     no_task = {k: v for k, v in batch.items() if k != "task"}
     with pytest.raises(ValueError, match="use_language=true needs the instruction under 'task'"):
         policy.predict_action_chunk(no_task, noise=noise)
@@ -434,7 +505,9 @@ def test_language_policy_save_load_round_trip(tmp_path):
     loaded = FlowMatchActor3DPolicy.from_pretrained(tmp_path).eval()
     assert loaded.config.use_language and loaded.config.text_vocab_size == 4096
     noise = torch.randn(2, 4, 1, 3)
-    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise)
+    )
     # select_action reads the task each step too (lerobot-eval puts the env's description there)
     obs = {k: v[:, -1] for k, v in batch.items() if k.startswith("observation.")}
     torch.manual_seed(5)
@@ -491,14 +564,24 @@ def test_generate_integrates_the_predicted_velocity_from_noise_to_data():
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "cams,ee_dim,action_dim,noise_model",
-    [(("front",), 8, 4, "rectified_flow"), (("front", "wrist"), 16, 16, "rectified_flow"),
-     (("front",), 16, 20, "ddpm"), (("front",), 8, 4, "rectified_flow:fps")],
+    [
+        (("front",), 8, 4, "rectified_flow"),
+        (("front", "wrist"), 16, 16, "rectified_flow"),
+        (("front",), 16, 20, "ddpm"),
+        (("front",), 8, 4, "rectified_flow:fps"),
+    ],
 )
 def test_forward_backward_and_inference(cams, ee_dim, action_dim, noise_model):
     sampling = "fps" if noise_model.endswith(":fps") else "density"
     noise_model = noise_model.split(":")[0]
-    cfg = small_config(cams, ee_dim, action_dim, noise_model=noise_model, scene_sampling=sampling,
-                       num_inference_steps=3 if noise_model == "ddpm" else None)
+    cfg = small_config(
+        cams,
+        ee_dim,
+        action_dim,
+        noise_model=noise_model,
+        scene_sampling=sampling,
+        num_inference_steps=3 if noise_model == "ddpm" else None,
+    )
     policy = FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(action_dim))
     assert keys.OBS_STATE not in cfg.input_features and keys.OBS_POINT_CLOUD not in cfg.input_features
     batch = synthetic_batch(cams, ee_dim=ee_dim, action_dim=action_dim)
@@ -507,10 +590,15 @@ def test_forward_backward_and_inference(cams, ee_dim, action_dim, noise_model):
     assert ("rot_l1" in info) == (action_dim != 4)
     loss.backward()
     grads = {n: p.grad for n, p in policy.named_parameters() if p.requires_grad}
-    for name in ("model.traj_encoder.weight", "model.position_head.2.weight", "model.gripper_head.2.weight",
-                 "model.backbone.fpn.layer_blocks.1.0.weight", "model.backbone.trunk.stem.0.weight",
-                 "model.cross_attn.layers.0.attn_adaln.modulation.1.weight",
-                 "model.cross_attn.layers.0.attn.k_proj.weight"):
+    for name in (
+        "model.traj_encoder.weight",
+        "model.position_head.2.weight",
+        "model.gripper_head.2.weight",
+        "model.backbone.fpn.layer_blocks.1.0.weight",
+        "model.backbone.trunk.stem.0.weight",
+        "model.cross_attn.layers.0.attn_adaln.modulation.1.weight",
+        "model.cross_attn.layers.0.attn.k_proj.weight",
+    ):
         assert grads[name] is not None and grads[name].abs().sum() > 0, name
     assert all(g is None or torch.isfinite(g).all() for g in grads.values())
     # AdaLN starts at zero (identity), so the time/proprio conditioning gets gradient from the 2nd step on
@@ -551,20 +639,31 @@ def test_without_history_only_the_current_pose_conditions_the_actions():
 
 
 @pytest.mark.parametrize("attention_dropout,expected", [(None, 0.1), (0.0, 0.0)])
-def test_attention_dropout_defaults_to_dropout_and_leaves_the_residual_dropout_alone(attention_dropout, expected):
-    policy = FlowMatchActor3DPolicy(small_config(dropout=0.1, attention_dropout=attention_dropout),
-                                    dataset_stats=action_stats(4))
+def test_attention_dropout_defaults_to_dropout_and_leaves_the_residual_dropout_alone(
+    attention_dropout, expected
+):
+    policy = FlowMatchActor3DPolicy(
+        small_config(dropout=0.1, attention_dropout=attention_dropout), dataset_stats=action_stats(4)
+    )
     attention = [m.dropout for m in policy.modules() if isinstance(m, RotaryMultiheadAttention)]
     residual = [m.p for m in policy.modules() if isinstance(m, torch.nn.Dropout)]
-    assert len(attention) == 4 and set(attention) == {expected}  # one layer each: proprio, cross, self, position
+    assert len(attention) == 4 and set(attention) == {
+        expected
+    }  # one layer each: proprio, cross, self, position
     assert residual and set(residual) == {0.1}
 
 
 def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     cams = ("front", "wrist")
-    policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
-        keys.ACTION: {"min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
-                      "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2)}})
+    policy = FlowMatchActor3DPolicy(
+        small_config(cams, 16, 16),
+        dataset_stats={
+            keys.ACTION: {
+                "min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
+                "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2),
+            }
+        },
+    )
     batch = synthetic_batch(cams, ee_dim=16, action_dim=16)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     for _ in range(2):  # move the weights (and GroupNorm/AdaLN) away from their init
@@ -572,7 +671,9 @@ def test_save_pretrained_then_from_pretrained_gives_identical_actions(tmp_path):
     policy.eval()
     policy.save_pretrained(tmp_path)
     loaded = FlowMatchActor3DPolicy.from_pretrained(tmp_path).eval()
-    assert torch.equal(loaded.model.pos_min, policy.model.pos_min) and float(loaded.model.normalizer_ready) == 1
+    assert (
+        torch.equal(loaded.model.pos_min, policy.model.pos_min) and float(loaded.model.normalizer_ready) == 1
+    )
     noise = torch.randn(2, 4, 2, 9)
     a0 = policy.predict_action_chunk(batch, noise=noise)
     a1 = loaded.predict_action_chunk(batch, noise=noise)
@@ -591,8 +692,10 @@ def test_ema_average_drives_inference_and_survives_save_load(tmp_path):
         optimizer_step(policy, batch, opt)
         online_weights.append(policy.model.position_head[0].weight.detach().clone())
     decay = 1 - 2 ** (-2 / 3)  # the second update's (power 2/3); the first copies the weights
-    torch.testing.assert_close(policy.ema.averaged.position_head[0].weight,
-                               decay * online_weights[0] + (1 - decay) * online_weights[1])
+    torch.testing.assert_close(
+        policy.ema.averaged.position_head[0].weight,
+        decay * online_weights[0] + (1 - decay) * online_weights[1],
+    )
     policy.eval()
     noise = torch.randn(2, 4, 1, 3)
     actions = policy.predict_action_chunk(batch, noise=noise)
@@ -605,9 +708,15 @@ def test_ema_average_drives_inference_and_survives_save_load(tmp_path):
 
 def test_cached_scene_keys_give_the_same_actions_as_recomputing_them_every_step():
     cams = ("front", "wrist")
-    policy = FlowMatchActor3DPolicy(small_config(cams, 16, 16), dataset_stats={
-        keys.ACTION: {"min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
-                      "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2)}})
+    policy = FlowMatchActor3DPolicy(
+        small_config(cams, 16, 16),
+        dataset_stats={
+            keys.ACTION: {
+                "min": torch.tensor([-0.3, 0.1, 0.0, -1, -1, -1, -1, 0] * 2),
+                "max": torch.tensor([0.4, 0.9, 0.5, 1, 1, 1, 1, 1.0] * 2),
+            }
+        },
+    )
     batch = synthetic_batch(cams, ee_dim=16, action_dim=16)
     for p in policy.model.cross_attn.parameters():  # AdaLN starts at zero: make every projection matter
         torch.nn.init.normal_(p, std=0.2)
@@ -625,7 +734,9 @@ def test_cached_scene_keys_give_the_same_actions_as_recomputing_them_every_step(
 
 
 def test_preprocessor_batches_a_single_observation_and_converts_depth_to_metres():
-    from lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor import make_3dfa_pre_post_processors
+    from lerobot_flowpolicies.policies.flowmatch_actor.processor_flowmatch_actor import (
+        make_3dfa_pre_post_processors,
+    )
 
     cfg = small_config()
     FlowMatchActor3DPolicy(cfg, dataset_stats=action_stats(4))
@@ -633,11 +744,15 @@ def test_preprocessor_batches_a_single_observation_and_converts_depth_to_metres(
     names = [type(s).__name__ for s in pre.steps]
     assert names[:2] == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep"]
     single = {k: v[0, -1] for k, v in synthetic_batch(("front",)).items() if k.startswith("observation.")}
-    single[keys.depth_key("front")] = single[keys.depth_key("front")] * 1000.0  # millimetres, as LeRobot returns
+    single[keys.depth_key("front")] = (
+        single[keys.depth_key("front")] * 1000.0
+    )  # millimetres, as LeRobot returns
     out = pre(single)
     assert out[keys.depth_key("front")].shape == (1, 1, H, H)
     assert out[keys.OBS_EE_POSE].shape == (1, 8) and out[keys.intrinsics_key("front")].shape == (1, 3, 3)
-    assert 0.5 <= float(out[keys.depth_key("front")].min()) and float(out[keys.depth_key("front")].max()) <= 1.5
+    assert (
+        float(out[keys.depth_key("front")].min()) >= 0.5 and float(out[keys.depth_key("front")].max()) <= 1.5
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -652,12 +767,16 @@ def test_joint_space_actions_are_rejected():
 
 
 def test_missing_calibration_and_depth_are_named():
-    with pytest.raises(FlowMatchActorInputError, match=r"camera 'front' has no calibration.*observation.intrinsics.front"):
+    with pytest.raises(
+        FlowMatchActorInputError, match=r"camera 'front' has no calibration.*observation.intrinsics.front"
+    ):
         FlowMatchActor3DPolicy(small_config(calibration=False))
     policy = FlowMatchActor3DPolicy(small_config(), dataset_stats=action_stats(4))
     batch = synthetic_batch(("front",))
     no_k = {k: v for k, v in batch.items() if k != keys.extrinsics_key("front")}
-    with pytest.raises(FlowMatchActorInputError, match=r"missing calibration \['observation.extrinsics.front'\]"):
+    with pytest.raises(
+        FlowMatchActorInputError, match=r"missing calibration \['observation.extrinsics.front'\]"
+    ):
         policy.forward(no_k)
     no_depth = {k: v for k, v in batch.items() if k != keys.depth_key("front")}
     with pytest.raises(FlowMatchActorInputError, match=r"missing 'observation.images.front_depth'.*metres"):
@@ -669,10 +788,18 @@ def test_missing_calibration_and_depth_are_named():
 
 def test_fixed_calibration_file_replaces_missing_calibration(tmp_path):
     path = tmp_path / "calib.json"
-    path.write_text(json.dumps({"cameras": {"front": {"intrinsics": camera_k().tolist(),
-                                                      "world_from_camera": torch.eye(4).tolist()}}}))
-    policy = FlowMatchActor3DPolicy(small_config(calibration=False, calibration_file=str(path)),
-                                    dataset_stats=action_stats(4))
+    path.write_text(
+        json.dumps(
+            {
+                "cameras": {
+                    "front": {"intrinsics": camera_k().tolist(), "world_from_camera": torch.eye(4).tolist()}
+                }
+            }
+        )
+    )
+    policy = FlowMatchActor3DPolicy(
+        small_config(calibration=False, calibration_file=str(path)), dataset_stats=action_stats(4)
+    )
     batch = synthetic_batch(("front",), calibration=False)
     loss, _ = policy.forward(batch)
     assert torch.isfinite(loss)
@@ -692,9 +819,12 @@ def test_smooth_positions_hand_computed():
 def test_action_smoothing_filters_the_executed_positions_across_chunks_and_resets_per_episode():
     ee_dim = action_dim = 16  # two arms, ee_quat
     stats = action_stats(action_dim)
-    raw = FlowMatchActor3DPolicy(small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2), dataset_stats=stats)
+    raw = FlowMatchActor3DPolicy(
+        small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2), dataset_stats=stats
+    )
     smoothed = FlowMatchActor3DPolicy(
-        small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2, action_smoothing=0.5), dataset_stats=stats
+        small_config(ee_dim=ee_dim, action_dim=action_dim, n_action_steps=2, action_smoothing=0.5),
+        dataset_stats=stats,
     )
     smoothed.load_state_dict(raw.state_dict())
     raw.eval(), smoothed.eval()
@@ -746,13 +876,20 @@ def test_chunk_ensembler_hand_computed_weights_and_quaternion_signs():
 def test_temporal_ensembling_averages_overlapping_chunks_in_select_action_and_resets_per_episode():
     ee_dim = action_dim = 8  # one arm, ee_quat
     policy = FlowMatchActor3DPolicy(
-        small_config(ee_dim=ee_dim, action_dim=action_dim, horizon=4, n_action_steps=2, temporal_ensemble_coeff=0.0),
+        small_config(
+            ee_dim=ee_dim, action_dim=action_dim, horizon=4, n_action_steps=2, temporal_ensemble_coeff=0.0
+        ),
         dataset_stats=action_stats(action_dim),
     ).eval()
-    chunks = iter([_ee_chunk(x, 4) + torch.arange(4.0)[None, :, None] * torch.eye(8)[0] for x in (0.0, 10.0, 20.0)])
+    chunks = iter(
+        [_ee_chunk(x, 4) + torch.arange(4.0)[None, :, None] * torch.eye(8)[0] for x in (0.0, 10.0, 20.0)]
+    )
     policy.predict_action_chunk = lambda batch, noise=None: next(chunks)
-    obs = {k: v[:1, -1] for k, v in synthetic_batch(("front",), b=1, ee_dim=ee_dim, action_dim=action_dim).items()
-           if k.startswith("observation.")}
+    obs = {
+        k: v[:1, -1]
+        for k, v in synthetic_batch(("front",), b=1, ee_dim=ee_dim, action_dim=action_dim).items()
+        if k.startswith("observation.")
+    }
     got = [policy.select_action(obs)[0, 0].item() for _ in range(4)]
     # chunk 0 predicts 0,1,2,3 for steps 0-3; chunk 1 (at step 2) predicts 10,11,.. for steps 2-5: plain means
     assert got == pytest.approx([0.0, 1.0, (2 + 10) / 2, (3 + 11) / 2])
@@ -770,28 +907,44 @@ def test_bad_configs_fail_clearly():
     with pytest.raises(ValueError, match="relative_position_range must be > 0 metres, got 0"):
         FlowMatchActor3DConfig(relative_positions=True, relative_position_range=0)
     with pytest.raises(ValueError, match="relative_delta_range must be > 0 metres per step, got -0.01"):
-        FlowMatchActor3DConfig(relative_positions=True, relative_position_mode="deltas", relative_delta_range=-0.01)
-    with pytest.raises(ValueError, match=r"relative_position_mode must be one of \('offsets', 'deltas'\), got 'cumsum'"):
+        FlowMatchActor3DConfig(
+            relative_positions=True, relative_position_mode="deltas", relative_delta_range=-0.01
+        )
+    with pytest.raises(
+        ValueError, match=r"relative_position_mode must be one of \('offsets', 'deltas'\), got 'cumsum'"
+    ):
         FlowMatchActor3DConfig(relative_positions=True, relative_position_mode="cumsum")
-    with pytest.raises(ValueError, match="relative_position_mode='deltas' takes effect only with relative_positions=true"):
+    with pytest.raises(
+        ValueError, match="relative_position_mode='deltas' takes effect only with relative_positions=true"
+    ):
         FlowMatchActor3DConfig(relative_position_mode="deltas")
     with pytest.raises(FlowMatchActorInputError, match="delta_xyz actions found here are relative already"):
         FlowMatchActor3DPolicy(small_config(relative_positions=True))
-    with pytest.raises(ValueError, match=r"action_smoothing must be in \(0, 1\] \(1 = no smoothing\) or null \(off\), got 0"):
+    with pytest.raises(
+        ValueError, match=r"action_smoothing must be in \(0, 1\] \(1 = no smoothing\) or null \(off\), got 0"
+    ):
         FlowMatchActor3DConfig(action_smoothing=0.0)
-    with pytest.raises(FlowMatchActorInputError, match="action_smoothing applies to absolute end-effector poses"):
+    with pytest.raises(
+        FlowMatchActorInputError, match="action_smoothing applies to absolute end-effector poses"
+    ):
         FlowMatchActor3DPolicy(small_config(action_smoothing=0.3))
     with pytest.raises(ValueError, match=r"temporal_ensemble_coeff must be a finite number >= 0 .* got -0.1"):
         FlowMatchActor3DConfig(temporal_ensemble_coeff=-0.1)
-    with pytest.raises(FlowMatchActorInputError, match="found here are 4-D delta_xyz: leave temporal_ensemble_coeff null"):
+    with pytest.raises(
+        FlowMatchActorInputError, match="found here are 4-D delta_xyz: leave temporal_ensemble_coeff null"
+    ):
         FlowMatchActor3DPolicy(small_config(temporal_ensemble_coeff=0.01))
-    with pytest.raises(ValueError, match=r"augment_zoom_range must be \[low, high\] with 0 < low <= high, got \[1.2, 0.8\]"):
+    with pytest.raises(
+        ValueError, match=r"augment_zoom_range must be \[low, high\] with 0 < low <= high, got \[1.2, 0.8\]"
+    ):
         FlowMatchActor3DConfig(augment_zoom_range=[1.2, 0.8])
     with pytest.raises(ValueError, match=r"augment_prob must be in \[0, 1\], got 2"):
         FlowMatchActor3DConfig(augment_prob=2)
     with pytest.raises(ValueError, match="rotary_max_frequency must be > 0 radians per metre, got -1"):
         FlowMatchActor3DConfig(rotary_max_frequency=-1.0)
-    with pytest.raises(ValueError, match=r"ema_max_decay in \[0, 1\); got ema_power=0.6666666666666666, ema_max_decay=1.0"):
+    with pytest.raises(
+        ValueError, match=r"ema_max_decay in \[0, 1\); got ema_power=0.6666666666666666, ema_max_decay=1.0"
+    ):
         FlowMatchActor3DConfig(ema_max_decay=1.0)
     with pytest.raises(RuntimeError, match="normaliser is unset"):
         FlowMatchActor3DPolicy(small_config()).forward(synthetic_batch(("front",)))
@@ -808,8 +961,9 @@ def test_cpu_presets_are_valid_configs():
     for name in names:
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
-        cfg = FlowMatchActor3DConfig(**{k: (tuple(v) if k == "optimizer_betas" else v)
-                                        for k, v in preset.policy_overrides.items()})
+        cfg = FlowMatchActor3DConfig(
+            **{k: (tuple(v) if k == "optimizer_betas" else v) for k, v in preset.policy_overrides.items()}
+        )
         assert cfg.backbone_num_stages <= 4
         schedules[name] = cfg.get_scheduler_preset()
         history[name] = cfg.observation_delta_indices
@@ -820,7 +974,10 @@ def test_cpu_presets_are_valid_configs():
         stages[name] = cfg.backbone_num_stages
         languages[name] = cfg.use_language
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
-    assert {n: r for n, r in relative.items() if r} == {"3dfa_cpu_relative": "offsets", "3dfa_cpu_fpn4_deltas": "deltas"}
+    assert {n: r for n, r in relative.items() if r} == {
+        "3dfa_cpu_relative": "offsets",
+        "3dfa_cpu_fpn4_deltas": "deltas",
+    }
     # attention_dropout None follows dropout (test_attention_dropout_defaults_to_dropout_and_leaves_...)
     assert dropouts["3dfa_cpu_nodropout"] == (0.0, None) and dropouts["3dfa_cpu"] == (0.1, None)
     # docs/results' 3dfa_cpu rows were trained without augmentation; only the zoom preset has it
@@ -830,7 +987,10 @@ def test_cpu_presets_are_valid_configs():
     assert [n for n, e in emas.items() if e] == ["3dfa_cpu_ema", "3dfa_cpu_fpn4", "3dfa_cpu_fpn4_deltas"]
     # the whole ResNet-18 under the stride-8 level only in 3dfa_cpu_fpn4 (and its variant); the others stop after layer2
     assert {n: s for n, s in stages.items() if s != 2} == {"3dfa_cpu_fpn4": 4, "3dfa_cpu_fpn4_deltas": 4}
-    assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == ("cosine", 200)
+    assert (schedules["3dfa_cpu_cosine"].name, schedules["3dfa_cpu_cosine"].num_warmup_steps) == (
+        "cosine",
+        200,
+    )
     assert [n for n, lang in languages.items() if lang] == ["3dfa_cpu_multitask"]  # the rest are single-task
 
 
@@ -846,7 +1006,10 @@ def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, 
     ckpt = tiny_training("3dfa").checkpoint  # lerobot-train, 2 steps (shared with the Hub round trip)
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "3dfa"
-    assert keys.depth_key("corner2") in cfg["input_features"] and keys.OBS_POINT_CLOUD not in cfg["input_features"]
+    assert (
+        keys.depth_key("corner2") in cfg["input_features"]
+        and keys.OBS_POINT_CLOUD not in cfg["input_features"]
+    )
 
     eval_one_episode(ckpt, [*METAWORLD_TEST_ENV_ARGS, "--env.episode_length=10"], tmp_path / "eval")
 

@@ -10,17 +10,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers h3dp)
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_flowpolicies.integration.keys import OBS_STATE
 from lerobot_flowpolicies.integration.processor_steps import DepthInputError, DepthToMetresStep
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
-from lerobot_flowpolicies.policies.h3dp.depth_layering import layer_boundaries, layer_index, layer_masks, layered_input
+from lerobot_flowpolicies.policies.h3dp.depth_layering import (
+    layer_boundaries,
+    layer_index,
+    layer_masks,
+    layered_input,
+)
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
 from lerobot_flowpolicies.policies.h3dp.multiscale_quantizer import MultiScaleResidualQuantizer
 from lerobot_flowpolicies.policies.h3dp.noise_intervals import scale_for_timestep, timestep_loss_weights
-from lerobot_flowpolicies.policies.h3dp.vector_quantizer import LayeredCodebook, nearest_code, perplexity, straight_through
+from lerobot_flowpolicies.policies.h3dp.vector_quantizer import (
+    LayeredCodebook,
+    nearest_code,
+    perplexity,
+    straight_through,
+)
 from tests.conftest import optimizer_step
 
 REPO = Path(__file__).resolve().parents[2]
@@ -32,7 +42,8 @@ H = W = 32
 def small_config(**kw) -> H3DPConfig:
     """Tiny but complete h3dp (all three levels), fast on one CPU thread."""
     args = dict(
-        device="cpu", push_to_hub=False,
+        device="cpu",
+        push_to_hub=False,
         input_features={
             RGB: PolicyFeature(FeatureType.VISUAL, (3, H, W)),
             DEPTH: PolicyFeature(FeatureType.VISUAL, (1, H, W)),
@@ -40,9 +51,19 @@ def small_config(**kw) -> H3DPConfig:
             "observation.point_cloud": PolicyFeature(FeatureType.STATE, (64, 6)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-        depth_min=0.5, depth_max=2.0, encoder_channels=(4, 8), codebook_size=32, codebook_dim=16,
-        scales=((1, 1), (2, 2), (3, 3), (4, 4)), obs_feature_dim=32, state_feature_dim=16, down_dims=(16, 32),
-        diffusion_step_embed_dim=16, n_groups=4, num_inference_steps=8, cond_proj_channels=4,
+        depth_min=0.5,
+        depth_max=2.0,
+        encoder_channels=(4, 8),
+        codebook_size=32,
+        codebook_dim=16,
+        scales=((1, 1), (2, 2), (3, 3), (4, 4)),
+        obs_feature_dim=32,
+        state_feature_dim=16,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        n_groups=4,
+        num_inference_steps=8,
+        cond_proj_channels=4,
     )
     args.update(kw)
     return H3DPConfig(**args)
@@ -112,7 +133,9 @@ def test_nearest_code_and_straight_through():
 def test_layered_codebook_quantize_gradient_reaches_used_codes_only():
     cb = LayeredCodebook(layers=2, num_codes=3, dim=2)
     with torch.no_grad():
-        cb.weight.copy_(torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [[5.0, 5.0], [-1.0, 0.0], [0.0, -1.0]]]))
+        cb.weight.copy_(
+            torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [[5.0, 5.0], [-1.0, 0.0], [0.0, -1.0]]])
+        )
     x = torch.tensor([[[0.9, 0.0]], [[0.1, -0.8]]])  # (L=2, N=1, C=2)
     codes, idx = cb.quantize(x)
     assert idx.tolist() == [[1], [2]]
@@ -162,13 +185,24 @@ def test_multiscale_quantizer_straight_through_losses_and_init():
     assert q.codebook.weight.grad.abs().sum() > 0 and q.phi[0][0].conv.weight.grad.abs().sum() > 0
     q.zero_grad()
     out.loss_commitment.sum().backward()  # commitment term: only to the encoder
-    assert f.grad.abs().sum() > 0 and (q.codebook.weight.grad is None or q.codebook.weight.grad.abs().sum() == 0)
+    assert f.grad.abs().sum() > 0 and (
+        q.codebook.weight.grad is None or q.codebook.weight.grad.abs().sum() == 0
+    )
 
 
 # ---------------------------------------------------------------- level 3: intervals
 def test_interval_to_scale_mapping():
     k = scale_for_timestep(torch.arange(100), 100, 4)
-    assert k[99] == 0 and k[75] == 0 and k[74] == 1 and k[50] == 1 and k[49] == 2 and k[25] == 2 and k[24] == 3 and k[0] == 3
+    assert (
+        k[99] == 0
+        and k[75] == 0
+        and k[74] == 1
+        and k[50] == 1
+        and k[49] == 2
+        and k[25] == 2
+        and k[24] == 3
+        and k[0] == 3
+    )
     assert k.bincount().tolist() == [25, 25, 25, 25]
     assert scale_for_timestep(torch.arange(10), 10, 1).tolist() == [0] * 10
     with pytest.raises(ValueError, match="timesteps must be in"):
@@ -179,12 +213,17 @@ def test_timestep_loss_weights_hand_computed():
     # betas 0.1, 0.2, 0.3 -> alphas 0.9, 0.8, 0.7, alphabar 0.9, 0.72, 0.504, SNR 9, 0.72/0.28, 0.504/0.496
     alphabar = torch.tensor([0.9, 0.72, 0.504])
     snr = torch.tensor([9.0, 0.72 / 0.28, 0.504 / 0.496])
-    elbo = torch.tensor([0.1 / (2 * 0.9 * 0.1), 0.2 / (2 * 0.8 * 0.28), 0.3 / (2 * 0.7 * 0.496)])  # 5/9, 25/56, ..
+    elbo = torch.tensor(
+        [0.1 / (2 * 0.9 * 0.1), 0.2 / (2 * 0.8 * 0.28), 0.3 / (2 * 0.7 * 0.496)]
+    )  # 5/9, 25/56, ..
     min_snr = torch.tensor([5.0 / 9.0, 1.0, 1.0])  # min(SNR, 5) / SNR
     cases = {
-        ("none", "epsilon"): torch.ones(3), ("none", "sample"): torch.ones(3),
-        ("elbo", "epsilon"): elbo, ("elbo", "sample"): elbo * snr,
-        ("min_snr", "epsilon"): min_snr, ("min_snr", "sample"): torch.tensor([5.0, 0.72 / 0.28, 0.504 / 0.496]),
+        ("none", "epsilon"): torch.ones(3),
+        ("none", "sample"): torch.ones(3),
+        ("elbo", "epsilon"): elbo,
+        ("elbo", "sample"): elbo * snr,
+        ("min_snr", "epsilon"): min_snr,
+        ("min_snr", "sample"): torch.tensor([5.0, 0.72 / 0.28, 0.504 / 0.496]),
     }
     for (weighting, prediction), expected in cases.items():
         got = timestep_loss_weights(alphabar, weighting, prediction, min_snr_gamma=5.0)
@@ -202,7 +241,9 @@ def test_diffusion_loss_weighting_scales_each_sample_by_its_timestep_weight():
     for weighting in ("none", "min_snr"):
         policy = H3DPPolicy(small_config(diffusion_loss_weighting=weighting, consistency_alpha=0.0))
         policy.load_state_dict(weights0)  # the same weights for both
-        policy.model.unet.register_forward_pre_hook(lambda _, args, w=weighting: steps.__setitem__(w, args[1]))
+        policy.model.unet.register_forward_pre_hook(
+            lambda _, args, w=weighting: steps.__setitem__(w, args[1])
+        )
         torch.manual_seed(3)  # the same noise and timesteps for both
         losses[weighting] = policy.forward(batch, reduction="none")[0]
     t = steps["none"]
@@ -212,7 +253,9 @@ def test_diffusion_loss_weighting_scales_each_sample_by_its_timestep_weight():
     torch.testing.assert_close(losses["min_snr"], losses["none"] * weights[t])
     assert torch.equal(H3DPPolicy(small_config()).loss_weights, torch.ones(100))  # the default: gamma_t = 1
     assert "loss_weights" not in H3DPPolicy(small_config()).state_dict()  # derived, not saved
-    with pytest.raises(ValueError, match=r"diffusion_loss_weighting must be one of \('none', 'elbo', 'min_snr'\)"):
+    with pytest.raises(
+        ValueError, match=r"diffusion_loss_weighting must be one of \('none', 'elbo', 'min_snr'\)"
+    ):
         small_config(diffusion_loss_weighting="snr")
 
 
@@ -306,10 +349,15 @@ def test_config_prunes_features_and_picks_camera():
 
 def test_default_sizes_match_the_paper():
     cfg = H3DPConfig(
-        input_features={RGB: PolicyFeature(FeatureType.VISUAL, (3, 128, 128)),
-                        DEPTH: PolicyFeature(FeatureType.VISUAL, (1, 128, 128)),
-                        OBS_STATE: PolicyFeature(FeatureType.STATE, (4,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, device="cpu", depth_min=0.5, depth_max=2.0,
+        input_features={
+            RGB: PolicyFeature(FeatureType.VISUAL, (3, 128, 128)),
+            DEPTH: PolicyFeature(FeatureType.VISUAL, (1, 128, 128)),
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        device="cpu",
+        depth_min=0.5,
+        depth_max=2.0,
     )
     policy = H3DPPolicy(cfg)
     n = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
@@ -317,14 +365,24 @@ def test_default_sizes_match_the_paper():
     assert cfg.num_layers == 4 and len(enc.encoder.encoders) == 4 and n(enc.encoder) < 700_000
     assert tuple(enc.quantizer.codebook.weight.shape) == (4, 512, 128)
     assert 1.5e6 < n(policy.model.unet) < 2.5e6
-    assert cfg.num_train_timesteps == 100 and cfg.num_inference_steps == 20 and cfg.beta_schedule == "squaredcos_cap_v2"
+    assert (
+        cfg.num_train_timesteps == 100
+        and cfg.num_inference_steps == 20
+        and cfg.beta_schedule == "squaredcos_cap_v2"
+    )
     assert type(policy.noise_scheduler).__name__ == "DPMSolverMultistepScheduler"
 
 
 @pytest.mark.parametrize(
     "flags",
-    [{}, {"use_depth_layering": False}, {"use_multiscale": False}, {"use_hierarchical_conditioning": False},
-     {"train_on_finest_scale_only": True}, {"prediction_type": "sample", "noise_scheduler_type": "DDIM"}],
+    [
+        {},
+        {"use_depth_layering": False},
+        {"use_multiscale": False},
+        {"use_hierarchical_conditioning": False},
+        {"train_on_finest_scale_only": True},
+        {"prediction_type": "sample", "noise_scheduler_type": "DDIM"},
+    ],
 )
 def test_forward_backward_and_select_action(flags):
     torch.manual_seed(0)
@@ -336,13 +394,23 @@ def test_forward_backward_and_select_action(flags):
     assert torch.isfinite(loss)
     loss.backward()
     grads = {name: p.grad for name, p in policy.model.named_parameters()}
-    assert all(g is not None and torch.isfinite(g).all() for g in grads.values()), [k for k, g in grads.items() if g is None]
-    for key in ("loss_diffusion", "loss_consistency", "vq_reconstruction_mse", "codebook_perplexity", "codebook_usage",
-                "codebook_restarted"):
+    assert all(g is not None and torch.isfinite(g).all() for g in grads.values()), [
+        k for k, g in grads.items() if g is None
+    ]
+    for key in (
+        "loss_diffusion",
+        "loss_consistency",
+        "vq_reconstruction_mse",
+        "codebook_perplexity",
+        "codebook_usage",
+        "codebook_restarted",
+    ):
         assert math.isfinite(info[key])
     assert len([k for k in info if k.startswith("codebook_perplexity_l")]) == cfg.num_layers
     assert 1.0 <= info["codebook_perplexity_min"] <= cfg.codebook_size
-    assert policy.model.obs_encoder.quantizer.codebook.weight.shape[0] == (1 if flags.get("use_depth_layering") is False else 4)
+    assert policy.model.obs_encoder.quantizer.codebook.weight.shape[0] == (
+        1 if flags.get("use_depth_layering") is False else 4
+    )
     per_sample, _ = policy.forward(batch, reduction="none")
     assert per_sample.shape == (3,)
     policy.eval()
@@ -401,8 +469,10 @@ def test_save_pretrained_from_pretrained_identical_actions(tmp_path):
         out.append(torch.stack([p.select_action(dict(obs)) for _ in range(3)]))
     assert torch.equal(out[0], out[1])
     noise = torch.randn(3, cfg.horizon, 4)
-    assert torch.equal(policy.predict_action_chunk(_stacked(batch), noise=noise),
-                       loaded.predict_action_chunk(_stacked(batch), noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(_stacked(batch), noise=noise),
+        loaded.predict_action_chunk(_stacked(batch), noise=noise),
+    )
 
 
 def _stacked(batch):
@@ -410,8 +480,14 @@ def _stacked(batch):
 
 
 def test_depth_range_from_dataset_stats():
-    stats = {DEPTH: {"min": torch.tensor([[[0.0]]]), "max": torch.tensor([[[5800.0]]]),
-                     "q01": torch.tensor([[[450.0]]]), "q99": torch.tensor([[[2500.0]]])}}
+    stats = {
+        DEPTH: {
+            "min": torch.tensor([[[0.0]]]),
+            "max": torch.tensor([[[5800.0]]]),
+            "q01": torch.tensor([[[450.0]]]),
+            "q99": torch.tensor([[[2500.0]]]),
+        }
+    }
     cfg = small_config(depth_min=None, depth_max=None)
     H3DPPolicy(cfg, dataset_stats=stats)
     assert (cfg.depth_min, cfg.depth_max) == (0.0, pytest.approx(5.8))  # mm -> m
@@ -422,7 +498,9 @@ def test_depth_range_from_dataset_stats():
 
 # ---------------------------------------------------------------- bad input
 def test_missing_depth_range_is_explained():
-    with pytest.raises(ValueError, match=r"--policy.depth_min and --policy.depth_max.*observation.images.corner2_depth"):
+    with pytest.raises(
+        ValueError, match=r"--policy.depth_min and --policy.depth_max.*observation.images.corner2_depth"
+    ):
         H3DPPolicy(small_config(depth_min=None, depth_max=None))
     with pytest.raises(ValueError, match="set both depth_min and depth_max"):
         small_config(depth_min=0.5, depth_max=None)
@@ -431,16 +509,24 @@ def test_missing_depth_range_is_explained():
 
 
 def test_no_camera_with_depth_partner_is_explained():
-    feats = {RGB: PolicyFeature(FeatureType.VISUAL, (3, H, W)), OBS_STATE: PolicyFeature(FeatureType.STATE, (4,))}
+    feats = {
+        RGB: PolicyFeature(FeatureType.VISUAL, (3, H, W)),
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
+    }
     with pytest.raises(ValueError, match=r"one RGB camera with a depth partner.*found none"):
         H3DPPolicy(small_config(input_features=feats))
-    two = {**small_config().input_features, "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, H, W)),
-           "observation.images.top_depth": PolicyFeature(FeatureType.VISUAL, (1, H, W))}
+    two = {
+        **small_config().input_features,
+        "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, H, W)),
+        "observation.images.top_depth": PolicyFeature(FeatureType.VISUAL, (1, H, W)),
+    }
     with pytest.raises(ValueError, match=r"\['corner2', 'top'\].*--policy.camera"):
         H3DPPolicy(small_config(input_features=dict(two)))
     cfg = small_config(input_features=dict(two), camera="top")
     H3DPPolicy(cfg)
-    assert sorted(cfg.input_features) == sorted(["observation.images.top", "observation.images.top_depth", OBS_STATE])
+    assert sorted(cfg.input_features) == sorted(
+        ["observation.images.top", "observation.images.top_depth", OBS_STATE]
+    )
 
 
 def test_wrong_depth_shape_is_explained():
@@ -467,12 +553,18 @@ def test_preprocessor_converts_depth_and_rejects_bad_depth():
 
     cfg = small_config()
     H3DPPolicy(cfg)
-    stats = {OBS_STATE: {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
-             "action": {"min": torch.full((4,), -1.0), "max": torch.ones(4)}}
+    stats = {
+        OBS_STATE: {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
+        "action": {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
+    }
     pre, post = make_h3dp_pre_post_processors(cfg, stats)
     names = [type(s).__name__ for s in pre.steps]
-    assert "DepthToMetresStep" in names and names.index("DepthToMetresStep") < names.index("NormalizerProcessorStep")
-    assert any(isinstance(s, DepthToMetresStep) and s.cameras == [CAM] and s.depth_unit == "mm" for s in pre.steps)
+    assert "DepthToMetresStep" in names and names.index("DepthToMetresStep") < names.index(
+        "NormalizerProcessorStep"
+    )
+    assert any(
+        isinstance(s, DepthToMetresStep) and s.cameras == [CAM] and s.depth_unit == "mm" for s in pre.steps
+    )
     obs = {RGB: torch.rand(3, H, W), DEPTH: torch.full((1, H, W), 1234.0), OBS_STATE: torch.zeros(4)}
     out = pre(dict(obs))
     assert out[DEPTH].shape == (1, 1, H, W) and torch.allclose(out[DEPTH], torch.tensor(1.234))
@@ -493,14 +585,25 @@ def test_preprocessor_converts_depth_and_rejects_bad_depth():
 
 
 # ---------------------------------------------------------------- presets
-@pytest.mark.parametrize("name, variant", [
-    ("h3dp_cpu", None), ("h3dp_cpu_no_layering", "no_layering"), ("h3dp_cpu_no_multiscale", "no_multiscale"),
-    ("h3dp_cpu_no_hierarchy", "no_hierarchy"), ("h3dp_cpu_2obs", "2obs"), ("h3dp_cpu_96px", "96px"),
-    ("h3dp_cpu_sample", "sample_prediction"), ("h3dp_cpu_sample_no_layering", "sample_no_layering"),
-    ("h3dp_cpu_sample_no_multiscale", "sample_no_multiscale"), ("h3dp_cpu_sample_no_hierarchy", "sample_no_hierarchy"),
-    ("h3dp_cpu_sample_aloha", "sample_prediction"), ("h3dp_cpu_gamma", "gamma_elbo"),
-    ("h3dp_cpu_sample_gamma", "sample_gamma_elbo"), ("h3dp_cpu_sample_emacopy", "sample_ema_copy"),
-])
+@pytest.mark.parametrize(
+    "name, variant",
+    [
+        ("h3dp_cpu", None),
+        ("h3dp_cpu_no_layering", "no_layering"),
+        ("h3dp_cpu_no_multiscale", "no_multiscale"),
+        ("h3dp_cpu_no_hierarchy", "no_hierarchy"),
+        ("h3dp_cpu_2obs", "2obs"),
+        ("h3dp_cpu_96px", "96px"),
+        ("h3dp_cpu_sample", "sample_prediction"),
+        ("h3dp_cpu_sample_no_layering", "sample_no_layering"),
+        ("h3dp_cpu_sample_no_multiscale", "sample_no_multiscale"),
+        ("h3dp_cpu_sample_no_hierarchy", "sample_no_hierarchy"),
+        ("h3dp_cpu_sample_aloha", "sample_prediction"),
+        ("h3dp_cpu_gamma", "gamma_elbo"),
+        ("h3dp_cpu_sample_gamma", "sample_gamma_elbo"),
+        ("h3dp_cpu_sample_emacopy", "sample_ema_copy"),
+    ],
+)
 def test_presets_are_valid_h3dp_configs(name, variant):
     from lerobot_flowpolicies.bench.presets import resolve_preset
 
@@ -555,23 +658,41 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
     # held-out action error by conditioning scale (what the README's h3dp analysis reports)
     from lerobot_flowpolicies.tools.action_eval import held_out_action_error
 
-    res = held_out_action_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], frame_stride=2, max_frames=6,
-                                batch_size=4)
+    res = held_out_action_error(
+        ckpt, metaworld_dataset, "local/mw_test", episodes=[1], frame_stride=2, max_frames=6, batch_size=4
+    )
     assert res["frames"] == 6 and set(res["action_l1"]) == {"hierarchical", "finest", "coarsest", "zero"}
     assert all(math.isfinite(v) and v > 0 for v in res["action_l1"].values()) and res["weights"] == "ema"
     # the "zero" row by hand: mean |min-max normalised action| over the chunks' real steps (frames 0, 2, .., 10
     # of episode 1; a step before the episode start is padding), with the dataset's own action stats
     episode_1 = LeRobotDataset("local/mw_test", root=metaworld_dataset, episodes=[1])
-    recorded = torch.as_tensor(np.asarray(episode_1.hf_dataset.with_format("numpy")["action"]), dtype=torch.float64)
+    recorded = torch.as_tensor(
+        np.asarray(episode_1.hf_dataset.with_format("numpy")["action"]), dtype=torch.float64
+    )
     stats = episode_1.meta.stats["action"]
     lo, hi = (torch.as_tensor(stats[k], dtype=torch.float64) for k in ("min", "max"))
     # a dimension the expert never varies (min == max) maps to -1, as LeRobot's normaliser divides by its eps
-    normalised = torch.where(hi > lo, 2 * (recorded - lo) / (hi - lo) - 1, torch.tensor(-1.0, dtype=torch.float64))
-    steps = [t + d for t in range(0, 12, 2) for d in policy.config.action_delta_indices if 0 <= t + d < len(recorded)]
+    normalised = torch.where(
+        hi > lo, 2 * (recorded - lo) / (hi - lo) - 1, torch.tensor(-1.0, dtype=torch.float64)
+    )
+    steps = [
+        t + d
+        for t in range(0, 12, 2)
+        for d in policy.config.action_delta_indices
+        if 0 <= t + d < len(recorded)
+    ]
     zero = float(normalised[steps].abs().mean())
     assert len(steps) == 6 * policy.config.horizon - 1  # one padded step: index -1 of frame 0
     assert res["action_l1"]["zero"] == pytest.approx(zero, rel=1e-5)
-    online = held_out_action_error(ckpt, metaworld_dataset, "local/mw_test", episodes=[1], frame_stride=2,
-                                   max_frames=6, batch_size=4, weights="online")
+    online = held_out_action_error(
+        ckpt,
+        metaworld_dataset,
+        "local/mw_test",
+        episodes=[1],
+        frame_stride=2,
+        max_frames=6,
+        batch_size=4,
+        weights="online",
+    )
     assert online["weights"] == "online" and online["action_l1"]["zero"] == res["action_l1"]["zero"]
     assert online["action_l1"]["hierarchical"] != res["action_l1"]["hierarchical"]  # 2 steps: EMA != online

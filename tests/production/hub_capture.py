@@ -36,21 +36,42 @@ def install(capture_dir: Path) -> None:
         (capture_dir / repo_id).mkdir(parents=True, exist_ok=True)
         return RepoUrl(f"{ENDPOINT}/{repo_id}", endpoint=ENDPOINT)
 
-    def upload_folder(self, *, repo_id, folder_path, commit_message=None, repo_type=None, allow_patterns=None,
-                      ignore_patterns=None, path_in_repo=None, **kwargs):
+    def upload_folder(
+        self,
+        *,
+        repo_id,
+        folder_path,
+        commit_message=None,
+        repo_type=None,
+        allow_patterns=None,
+        ignore_patterns=None,
+        path_in_repo=None,
+        **kwargs,
+    ):
         src = Path(folder_path)
         files = sorted(str(p.relative_to(src)) for p in src.rglob("*") if p.is_file())
-        kept = list(filter_repo_objects(files, allow_patterns=allow_patterns, ignore_patterns=ignore_patterns))
+        kept = list(
+            filter_repo_objects(files, allow_patterns=allow_patterns, ignore_patterns=ignore_patterns)
+        )
         dest = capture_dir / repo_id / (path_in_repo or "")
         for rel in kept:
             (dest / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src / rel, dest / rel)
         oid = hashlib.sha1("\n".join(kept).encode() + (commit_message or "").encode()).hexdigest()
         with log.open("a") as f:
-            f.write(json.dumps({"repo_id": repo_id, "repo_type": repo_type, "message": commit_message,
-                                "files": kept}) + "\n")
-        return CommitInfo(commit_url=f"{ENDPOINT}/{repo_id}/commit/{oid}", commit_message=commit_message or "",
-                          commit_description="", oid=oid, _endpoint=ENDPOINT)
+            f.write(
+                json.dumps(
+                    {"repo_id": repo_id, "repo_type": repo_type, "message": commit_message, "files": kept}
+                )
+                + "\n"
+            )
+        return CommitInfo(
+            commit_url=f"{ENDPOINT}/{repo_id}/commit/{oid}",
+            commit_message=commit_message or "",
+            commit_description="",
+            oid=oid,
+            _endpoint=ENDPOINT,
+        )
 
     def validate(self, repo_type=None):
         """Offline stand-in for the Hub's YAML check: the metadata must parse back into card data."""

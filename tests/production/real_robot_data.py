@@ -28,13 +28,21 @@ def read_fixture(src_root: Path) -> tuple[dict[str, np.ndarray], str, str]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     src = LeRobotDataset(SRC_REPO_ID, root=src_root)
-    cameras = [k[len("observation.images."):] for k in src.meta.camera_keys if not k.endswith("_depth")]
+    cameras = [k[len("observation.images.") :] for k in src.meta.camera_keys if not k.endswith("_depth")]
     if len(cameras) != 1:
         raise ValueError(f"expected one camera in the fixture, found {cameras}")
     cols = src.hf_dataset.with_format("numpy")
-    names = [keys.OBS_STATE, keys.OBS_EE_POSE, keys.ACTION, "episode_index", "frame_index",
-             keys.rgb_key(cameras[0]), keys.depth_key(cameras[0]),
-             keys.intrinsics_key(cameras[0]), keys.extrinsics_key(cameras[0])]
+    names = [
+        keys.OBS_STATE,
+        keys.OBS_EE_POSE,
+        keys.ACTION,
+        "episode_index",
+        "frame_index",
+        keys.rgb_key(cameras[0]),
+        keys.depth_key(cameras[0]),
+        keys.intrinsics_key(cameras[0]),
+        keys.extrinsics_key(cameras[0]),
+    ]
     data = {n: np.asarray(cols[n]) for n in names}
     return data, cameras[0], src.meta.tasks.index[0]
 
@@ -43,10 +51,14 @@ def calibration_dict(intrinsics: np.ndarray, extrinsics: np.ndarray, camera: str
     """The calibration-file content for one fixed camera (checks it really is fixed)."""
     for name, arr in (("intrinsics", intrinsics), ("extrinsics", extrinsics)):
         if np.ptp(arr, axis=0).max() > 1e-6:
-            raise ValueError(f"the fixture's camera {name} change over time; a calibration file holds one value")
+            raise ValueError(
+                f"the fixture's camera {name} change over time; a calibration file holds one value"
+            )
     return {
         "convention": "opencv",
-        "cameras": {camera: {"intrinsics": intrinsics[0].tolist(), "world_from_camera": extrinsics[0].tolist()}},
+        "cameras": {
+            camera: {"intrinsics": intrinsics[0].tolist(), "world_from_camera": extrinsics[0].tolist()}
+        },
     }
 
 
@@ -70,28 +82,37 @@ def build_real_robot_dataset(
     data, cam, task = read_fixture(src_root)
     h, w = data[keys.rgb_key(cam)].shape[1:3]
     features = {
-        keys.OBS_STATE: {"dtype": "float32", "shape": (4,), "names": ["hand_x", "hand_y", "hand_z", "gripper"]},
+        keys.OBS_STATE: {
+            "dtype": "float32",
+            "shape": (4,),
+            "names": ["hand_x", "hand_y", "hand_z", "gripper"],
+        },
         keys.OBS_EE_POSE: {"dtype": "float32", "shape": (8,), "names": None},
         keys.ACTION: {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]},
         keys.rgb_key(cam): {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
         keys.depth_key(cam): {
-            "dtype": "video" if depth_as_video else "image", "shape": (h, w, 1),
-            "names": ["height", "width", "channels"], "info": {"is_depth_map": True},
+            "dtype": "video" if depth_as_video else "image",
+            "shape": (h, w, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
         },
     }
-    ds = LeRobotDataset.create(repo_id, fps=80, features=features, root=dst_root, robot_type="real_arm",
-                               use_videos=True)
+    ds = LeRobotDataset.create(
+        repo_id, fps=80, features=features, root=dst_root, robot_type="real_arm", use_videos=True
+    )
     episodes = data["episode_index"]
     for ep in np.unique(episodes):
         for i in np.nonzero(episodes == ep)[0]:
-            ds.add_frame({
-                keys.OBS_STATE: data[keys.OBS_STATE][i].astype(np.float32),
-                keys.OBS_EE_POSE: data[keys.OBS_EE_POSE][i].astype(np.float32),
-                keys.ACTION: data[keys.ACTION][i].astype(np.float32),
-                keys.rgb_key(cam): data[keys.rgb_key(cam)][i],
-                keys.depth_key(cam): metres_to_sensor_mm(data[keys.depth_key(cam)][i])[..., None],
-                "task": task,
-            })
+            ds.add_frame(
+                {
+                    keys.OBS_STATE: data[keys.OBS_STATE][i].astype(np.float32),
+                    keys.OBS_EE_POSE: data[keys.OBS_EE_POSE][i].astype(np.float32),
+                    keys.ACTION: data[keys.ACTION][i].astype(np.float32),
+                    keys.rgb_key(cam): data[keys.rgb_key(cam)][i],
+                    keys.depth_key(cam): metres_to_sensor_mm(data[keys.depth_key(cam)][i])[..., None],
+                    "task": task,
+                }
+            )
         ds.save_episode()
     ds.finalize()
     calib = calibration_dict(data[keys.intrinsics_key(cam)], data[keys.extrinsics_key(cam)], cam)
@@ -112,16 +133,16 @@ def ideal_tracks(src_root: Path, num_tracks: int = 300, visibility_tol_m: float 
     import torch
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_flowpolicies.spatial import geometry
     from lerobot_flowpolicies.data.record import load_recording_meta
     from lerobot_flowpolicies.data.scene_flow import from_body_frame, select_query_points, to_body_frame
+    from lerobot_flowpolicies.spatial import geometry
 
     data, cam, _ = read_fixture(src_root)
     meta = load_recording_meta(src_root)
     cls = EnvConfig.get_choice_class(meta["env"])
-    env = cls(**{k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}).make_single_env(
-        segmentation=True
-    )
+    env = cls(
+        **{k: v for k, v in meta["env_config"].items() if k in cls.__dataclass_fields__}
+    ).make_single_env(segmentation=True)
     k = torch.as_tensor(data[keys.intrinsics_key(cam)][0], dtype=torch.float64)
     e = torch.as_tensor(data[keys.extrinsics_key(cam)][0], dtype=torch.float64)
     out = {}

@@ -60,28 +60,53 @@ def main() -> None:
 # Model sizes of the end-to-end tests in tests/policies/ (a lerobot-train step takes seconds on CPU).
 TINY_POLICY_ARGS = {
     "3dfdp": [
-        "--policy.down_dims=[32,64]", "--policy.flow_transformer_dim=32", "--policy.flow_transformer_layers=1",
-        "--policy.flow_transformer_heads=4", "--policy.num_inference_steps=2", "--policy.n_groups=4",
+        "--policy.down_dims=[32,64]",
+        "--policy.flow_transformer_dim=32",
+        "--policy.flow_transformer_layers=1",
+        "--policy.flow_transformer_heads=4",
+        "--policy.num_inference_steps=2",
+        "--policy.n_groups=4",
         "--policy.action_flow_source=predicted",
     ],
     "3dfa": [
-        "--policy.backbone=resnet18", "--policy.backbone_num_stages=2", "--policy.use_group_norm=true",
-        "--policy.num_self_attn_layers=1", "--policy.horizon=8", "--policy.n_action_steps=4",
+        "--policy.backbone=resnet18",
+        "--policy.backbone_num_stages=2",
+        "--policy.use_group_norm=true",
+        "--policy.num_self_attn_layers=1",
+        "--policy.horizon=8",
+        "--policy.n_action_steps=4",
     ],
     "h3dp": [
-        "--policy.encoder_channels=[4,8]", "--policy.codebook_size=32", "--policy.codebook_dim=16",
-        "--policy.scales=[[1,1],[2,2],[3,3],[4,4]]", "--policy.down_dims=[16,32]", "--policy.n_groups=4",
-        "--policy.num_inference_steps=4", "--policy.depth_min=0.5", "--policy.depth_max=2.0",
+        "--policy.encoder_channels=[4,8]",
+        "--policy.codebook_size=32",
+        "--policy.codebook_dim=16",
+        "--policy.scales=[[1,1],[2,2],[3,3],[4,4]]",
+        "--policy.down_dims=[16,32]",
+        "--policy.n_groups=4",
+        "--policy.num_inference_steps=4",
+        "--policy.depth_min=0.5",
+        "--policy.depth_max=2.0",
     ],
 }
 
 
-def train_args(policy_type: str, dataset_root: Path, output_dir: Path, steps: int, save_freq: int) -> list[str]:
+def train_args(
+    policy_type: str, dataset_root: Path, output_dir: Path, steps: int, save_freq: int
+) -> list[str]:
     """lerobot-train arguments for a tiny CPU run of ``policy_type`` on the `metaworld_dataset` fixture."""
     return [
-        f"--policy.type={policy_type}", *TINY_POLICY_ARGS[policy_type], "--dataset.repo_id=local/mw_test",
-        f"--dataset.root={dataset_root}", "--policy.device=cpu", "--policy.push_to_hub=false", f"--steps={steps}",
-        "--batch_size=2", "--num_workers=0", f"--save_freq={save_freq}", "--log_freq=1", "--wandb.enable=false",
+        f"--policy.type={policy_type}",
+        *TINY_POLICY_ARGS[policy_type],
+        "--dataset.repo_id=local/mw_test",
+        f"--dataset.root={dataset_root}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--steps={steps}",
+        "--batch_size=2",
+        "--num_workers=0",
+        f"--save_freq={save_freq}",
+        "--log_freq=1",
+        "--wandb.enable=false",
         f"--output_dir={output_dir}",
     ]
 

@@ -21,8 +21,19 @@ from tests.conftest import run_cli
 from tests.production.record_train import read_step_log, state_hash, train_args
 
 RECORDER = Path(__file__).with_name("record_train.py")
-LAUNCH = ["accelerate", "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-          "--mixed_precision", "no", "--dynamo_backend", "no"]
+LAUNCH = [
+    "accelerate",
+    "launch",
+    "--multi_gpu",
+    "--num_processes",
+    "2",
+    "--num_machines",
+    "1",
+    "--mixed_precision",
+    "no",
+    "--dynamo_backend",
+    "no",
+]
 # h3dp: codes fall dead after one step (use EMA 0.1 * 1 + 0.9 * count < 0.5), so the restart runs under DDP
 H3DP_RESTARTS = ["--policy.dead_code_decay=0.1", "--policy.dead_code_threshold=0.5"]
 
@@ -44,7 +55,9 @@ def test_every_trainable_parameter_gets_a_gradient_from_the_3dfa_backbone():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", ["3dfdp", "3dfa", "h3dp"])
-def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(policy_type, metaworld_dataset, tmp_path):
+def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(
+    policy_type, metaworld_dataset, tmp_path
+):
     from lerobot.policies.factory import get_policy_class
 
     out, log = tmp_path / "train", tmp_path / "steps"
@@ -59,7 +72,9 @@ def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(poli
     assert sorted(ranks[0]) == sorted(ranks[1]) == [1, 2]
     assert ranks[0][1]["loss"] != ranks[1][1]["loss"]  # each rank trained on its own shard
     for step in (1, 2):
-        assert ranks[0][step]["state_sha256"] == ranks[1][step]["state_sha256"], f"ranks diverged at step {step}"
+        assert ranks[0][step]["state_sha256"] == ranks[1][step]["state_sha256"], (
+            f"ranks diverged at step {step}"
+        )
     if policy_type == "h3dp":
         restarted = [float(v) for v in re.findall(r"codebook_restarted:([0-9.]+)", text)]
         assert restarted and max(restarted) > 0
@@ -78,11 +93,23 @@ def test_two_process_resume_continues_the_uninterrupted_ddp_run_exactly(metaworl
     run_cli([*LAUNCH, str(RECORDER), *args], timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(straight_log)})
     config = straight_out / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
     resumed_log = tmp_path / "resumed_steps"
-    run_cli([*LAUNCH, str(RECORDER), f"--config_path={config}", "--resume=true", f"--output_dir={tmp_path / 'resumed'}"],
-            timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(resumed_log)})
+    run_cli(
+        [
+            *LAUNCH,
+            str(RECORDER),
+            f"--config_path={config}",
+            "--resume=true",
+            f"--output_dir={tmp_path / 'resumed'}",
+        ],
+        timeout=600,
+        env={"FLOWPOLICIES_STEP_LOG": str(resumed_log)},
+    )
     for rank in (0, 1):
         straight, resumed = read_step_log(straight_log, rank), read_step_log(resumed_log, rank)
         assert sorted(resumed) == [3, 4]
         for step in (3, 4):
-            assert resumed[step]["loss"] == pytest.approx(straight[step]["loss"], rel=1e-6, abs=0), (rank, step)
+            assert resumed[step]["loss"] == pytest.approx(straight[step]["loss"], rel=1e-6, abs=0), (
+                rank,
+                step,
+            )
             assert resumed[step]["state_sha256"] == straight[step]["state_sha256"], (rank, step)

@@ -19,12 +19,12 @@ import draccus
 import pytest
 import torch
 from huggingface_hub import ModelCard
-from safetensors.torch import load_file, save_file
-
-import lerobot_flowpolicies  # noqa: F401  (registers the policies)
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
+from safetensors.torch import load_file, save_file
+
+import lerobot_flowpolicies  # noqa: F401  (registers the policies)
 from lerobot_flowpolicies.integration.pretrained import (
     CheckpointMismatchError,
     FlowPolicyPretrained,
@@ -64,14 +64,19 @@ def test_push_to_hub_round_trip(policy_type, metaworld_dataset, tiny_training):
     commits = [json.loads(line) for line in (capture / "commits.jsonl").read_text().splitlines()]
     assert [c["repo_id"] for c in commits] == [repo_id] * 3
     assert {"model.safetensors", "config.json", "train_config.json", "README.md"} <= set(commits[0]["files"])
-    assert "policy_preprocessor.json" in commits[1]["files"] and "policy_postprocessor.json" in commits[2]["files"]
+    assert (
+        "policy_preprocessor.json" in commits[1]["files"]
+        and "policy_postprocessor.json" in commits[2]["files"]
+    )
     pushed = capture / repo_id
     assert json.loads((pushed / "config.json").read_text())["type"] == policy_type
     train_cfg = json.loads((pushed / "train_config.json").read_text())
     assert train_cfg["policy"]["type"] == policy_type and train_cfg["dataset"]["repo_id"] == "local/mw_test"
     for name in ("policy_preprocessor.json", "policy_postprocessor.json"):
         steps = json.loads((pushed / name).read_text())["steps"]
-        assert any(s.get("registry_name") in ("normalizer_processor", "unnormalizer_processor") for s in steps)
+        assert any(
+            s.get("registry_name") in ("normalizer_processor", "unnormalizer_processor") for s in steps
+        )
     assert list(pushed.glob("policy_preprocessor_step_*.safetensors"))
 
     # the model card: LeRobot's fields plus policy type, paper, dataset, training command, how to load
@@ -83,12 +88,18 @@ def test_push_to_hub_round_trip(policy_type, metaworld_dataset, tiny_training):
     paper = policy_cls.paper
     assert f"--policy.type={policy_type}" in text and paper.title in text and paper.authors[0] in text
     assert f"https://arxiv.org/abs/{ARXIV[policy_type]}" in text and "`local/mw_test`" in text
-    assert "import lerobot_flowpolicies" in text and f'{policy_cls.__name__}.from_pretrained("{repo_id}")' in text
+    assert (
+        "import lerobot_flowpolicies" in text
+        and f'{policy_cls.__name__}.from_pretrained("{repo_id}")' in text
+    )
     eval_line = next(line for line in text.splitlines() if line.startswith("lerobot-eval "))
     card_env_args = [a for a in shlex.split(eval_line) if a.startswith("--env.")]
     # the env that recorded the dataset, with the sizes the policy's inputs were built for
     assert f"--policy.path={repo_id}" in eval_line and {
-        "--env.type=metaworld_3d", "--env.task=drawer-open-v3", "--env.image_height=64", "--env.num_points=512",
+        "--env.type=metaworld_3d",
+        "--env.task=drawer-open-v3",
+        "--env.image_height=64",
+        "--env.num_points=512",
     } <= set(card_env_args)
     command = text.split("trained with (the command line as run):\n\n```bash\n", 1)[1].split("\n```", 1)[0]
     assert shlex.split(command.replace("\\\n", " ")) == ["lerobot-train", *train_args]
@@ -110,7 +121,12 @@ def test_push_to_hub_round_trip(policy_type, metaworld_dataset, tiny_training):
     # every file lerobot-eval reads from a policy path (config, weights, processors) is the checkpoint's,
     # byte for byte: evaluating the pushed folder is evaluating the checkpoint (the end-to-end tests do)
     ckpt_files = sorted(p.name for p in ckpt.iterdir())
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= set(ckpt_files)
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= set(ckpt_files)
     differ = [name for name in ckpt_files if (pushed / name).read_bytes() != (ckpt / name).read_bytes()]
     assert not differ, f"pushed files that differ from the checkpoint's: {differ}"
     assert sorted(p.name for p in pushed.iterdir()) == sorted([*ckpt_files, "README.md"])
@@ -192,8 +208,11 @@ def test_config_that_changes_a_shape_is_refused_naming_key_and_shapes(saved_poli
 def test_every_policy_names_its_paper_and_a_policy_without_one_is_rejected():
     assert {cls.name: cls.paper.arxiv_id for cls in POLICY_CLASSES.values()} == ARXIV
     with pytest.raises(TypeError, match="must define `paper = PaperInfo"):
-        type("NoPaperPolicy", (FlowPolicyPretrained, PreTrainedPolicy),
-             {"config_class": FlowDiffusion3DPolicy.config_class, "name": "no_paper"})
+        type(
+            "NoPaperPolicy",
+            (FlowPolicyPretrained, PreTrainedPolicy),
+            {"config_class": FlowDiffusion3DPolicy.config_class, "name": "no_paper"},
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -202,7 +221,10 @@ def test_every_policy_names_its_paper_and_a_policy_without_one_is_rejected():
 def _train_cfg() -> TrainPipelineConfig:
     return TrainPipelineConfig(
         dataset=DatasetConfig(repo_id="local/mw_test", root="/data/mw_test"),
-        policy=small_config(repo_id="user/x", down_dims=(16, 32)), steps=7, batch_size=3, num_workers=0,
+        policy=small_config(repo_id="user/x", down_dims=(16, 32)),
+        steps=7,
+        batch_size=3,
+        num_workers=0,
     )
 
 

@@ -32,8 +32,8 @@ from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policies and processor steps)
-from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.deploy.chunks import ObservationHistory, TimestepEnsembler
+from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import FlowMatchActor3DPolicy
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
@@ -72,9 +72,19 @@ def _launch_server(workdir: Path, *flags: str) -> SimpleNamespace:
     port = _free_port()
     log = open(workdir / "server.log", "w")  # noqa: SIM115  (closed in _stop_server)
     proc = subprocess.Popen(
-        [str(BIN / "flowpolicies-policy-server"), "--host=127.0.0.1", f"--port={port}",
-         "--inference_latency=0", "--obs_queue_timeout=5", f"--inference_seed={SEED}", *flags],
-        cwd=workdir, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        [
+            str(BIN / "flowpolicies-policy-server"),
+            "--host=127.0.0.1",
+            f"--port={port}",
+            "--inference_latency=0",
+            "--obs_queue_timeout=5",
+            f"--inference_seed={SEED}",
+            *flags,
+        ],
+        cwd=workdir,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     return SimpleNamespace(proc=proc, log=log, address=f"127.0.0.1:{port}", workdir=workdir)
 
@@ -144,7 +154,7 @@ def robot_features(names: list[str], h: int = H, w: int = W, depth: bool = True)
     """What robot_client sends as lerobot_features for an arm with one RGB-D camera."""
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
-    hw = {**{n: float for n in names}, CAM: (h, w, 3)}
+    hw = {**dict.fromkeys(names, float), CAM: (h, w, 3)}
     if depth:
         hw[f"{CAM}_depth"] = (h, w, 1)
     return hw_to_dataset_features(hw, "observation", use_video=False)
@@ -170,10 +180,13 @@ class LocalRollout:
 
         cfg = PreTrainedConfig.from_pretrained(str(path))
         self.policy = get_policy_class(policy_type).from_pretrained(str(path), config=cfg)
-        overrides = {"device_processor": {"device": "cpu"},
-                     "rename_observations_processor": {"rename_map": rename_map or {}}}
-        self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(path),
-                                                       preprocessor_overrides=overrides)
+        overrides = {
+            "device_processor": {"device": "cpu"},
+            "rename_observations_processor": {"rename_map": rename_map or {}},
+        }
+        self.pre, self.post = make_pre_post_processors(
+            cfg, pretrained_path=str(path), preprocessor_overrides=overrides
+        )
         self.features = robot_features(names)
 
     def act(self, raw: dict, new_chunk: bool) -> torch.Tensor:
@@ -205,8 +218,14 @@ def checkout_stays_clean():
 def env():
     from lerobot_flowpolicies.envs.metaworld_3d import MetaWorld3DEnv
 
-    env = MetaWorld3DEnv("drawer-open-v3", cameras=(CAM,), image_height=H, image_width=W,
-                         num_points=fdp_t.N_POINTS, episode_length=EPISODE)
+    env = MetaWorld3DEnv(
+        "drawer-open-v3",
+        cameras=(CAM,),
+        image_height=H,
+        image_width=W,
+        num_points=fdp_t.N_POINTS,
+        episode_length=EPISODE,
+    )
     yield env
     env.close()
 
@@ -230,19 +249,29 @@ def checkpoints(env, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("checkpoints")
     torch.manual_seed(0)
     fdp_cfg = fdp_t.small_config(
-        input_features={keys.OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
-                        keys.rgb_key(CAM): PolicyFeature(FeatureType.VISUAL, (3, H, W)),
-                        keys.depth_key(CAM): PolicyFeature(FeatureType.VISUAL, (1, H, W))},
-        calibration=calib, use_point_cloud_rgb=True, num_points=fdp_t.N_POINTS, n_action_steps=K,
+        input_features={
+            keys.OBS_STATE: PolicyFeature(FeatureType.STATE, (4,)),
+            keys.rgb_key(CAM): PolicyFeature(FeatureType.VISUAL, (3, H, W)),
+            keys.depth_key(CAM): PolicyFeature(FeatureType.VISUAL, (1, H, W)),
+        },
+        calibration=calib,
+        use_point_cloud_rgb=True,
+        num_points=fdp_t.N_POINTS,
+        n_action_steps=K,
     )
     fa_cfg = fa_t.small_config(cams=(CAM,), calibration=False, horizon=8, n_action_steps=K)
     fa_cfg.calibration = calib
-    h3_stats = {keys.OBS_STATE: {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
-                keys.ACTION: {"min": torch.full((4,), -1.0), "max": torch.ones(4)}}
+    h3_stats = {
+        keys.OBS_STATE: {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
+        keys.ACTION: {"min": torch.full((4,), -1.0), "max": torch.ones(4)},
+    }
     return {
         "3dfdp": _save_checkpoint(FlowDiffusion3DPolicy(fdp_cfg), fdp_t._stats(), root / "3dfdp"),
-        "3dfa": _save_checkpoint(FlowMatchActor3DPolicy(fa_cfg, dataset_stats=fa_t.action_stats(4)),
-                                 fa_t.action_stats(4), root / "3dfa"),
+        "3dfa": _save_checkpoint(
+            FlowMatchActor3DPolicy(fa_cfg, dataset_stats=fa_t.action_stats(4)),
+            fa_t.action_stats(4),
+            root / "3dfa",
+        ),
         "h3dp": _save_checkpoint(H3DPPolicy(h3_t.small_config(n_action_steps=K)), h3_stats, root / "h3dp"),
     }
 
@@ -253,8 +282,11 @@ def servers(tmp_path_factory):
     base = tmp_path_factory.mktemp("policy_servers")
     launched = {
         "plain": _launch_server(base / "plain"),
-        "ensembling": _launch_server(base / "ensembling", f"--temporal_ensemble_coeff={ENSEMBLE_COEFF}",
-                                     f"--rename_map={json.dumps(POSE_TO_EE)}"),
+        "ensembling": _launch_server(
+            base / "ensembling",
+            f"--temporal_ensemble_coeff={ENSEMBLE_COEFF}",
+            f"--rename_map={json.dumps(POSE_TO_EE)}",
+        ),
     }
     yield launched
     for server in launched.values():
@@ -323,9 +355,11 @@ def test_served_chunks_equal_local_inference_over_an_episode(policy_type, server
     assert torch.equal(served, local), (served - local).abs().max()
     # what the round trip adds (reported, not asserted: docs/deployment.md; run with -s to see it)
     trip, chunk = statistics.median(run["round_trip_s"]), statistics.median(run["local_chunk_s"])
-    print(f"\n[loopback latency] {policy_type}: served chunk {1000 * trip:.1f} ms, local chunk "
-          f"{1000 * chunk:.1f} ms (medians of {LATENCY_PROBES}), +{1000 * (trip - chunk):.1f} ms, "
-          f"ratio {trip / chunk:.2f}")
+    print(
+        f"\n[loopback latency] {policy_type}: served chunk {1000 * trip:.1f} ms, local chunk "
+        f"{1000 * chunk:.1f} ms (medians of {LATENCY_PROBES}), +{1000 * (trip - chunk):.1f} ms, "
+        f"ratio {trip / chunk:.2f}"
+    )
 
 
 def test_patch_off_switch_leaves_lerobots_server_alone(monkeypatch, tmp_path):
@@ -339,7 +373,7 @@ def test_patch_off_switch_leaves_lerobots_server_alone(monkeypatch, tmp_path):
     monkeypatch.setenv("FLOWPOLICIES_DISABLE_POLICY_SERVER_PATCH", "1")
     before = list(constants.SUPPORTED_POLICIES)
     assert install_policy_server_patch() is False
-    assert constants.SUPPORTED_POLICIES == before and "3dfdp" not in before
+    assert before == constants.SUPPORTED_POLICIES and "3dfdp" not in before
 
 
 def test_history_keeps_the_previous_timesteps_and_fills_gaps_like_an_episode_start():
@@ -391,27 +425,45 @@ def test_bad_setups_get_clear_errors_and_the_server_keeps_serving(server, checkp
     invalid = grpc.StatusCode.INVALID_ARGUMENT
     cases = {  # name: (setup arguments, status, fragments of the message)
         "unknown policy type": (
-            ("no_such_policy", fdp, state), grpc.StatusCode.UNKNOWN,
-            ["Policy type no_such_policy not supported", "'3dfdp'", "'3dfa'", "'h3dp'"]),
+            ("no_such_policy", fdp, state),
+            grpc.StatusCode.UNKNOWN,
+            ["Policy type no_such_policy not supported", "'3dfdp'", "'3dfa'", "'h3dp'"],
+        ),
         "no checkpoint": (
-            ("3dfdp", missing, state), grpc.StatusCode.NOT_FOUND,
-            [f"checkpoint '{missing}' not found", "no such directory on the server"]),
+            ("3dfdp", missing, state),
+            grpc.StatusCode.NOT_FOUND,
+            [f"checkpoint '{missing}' not found", "no such directory on the server"],
+        ),
         "other policy's checkpoint": (
-            ("3dfa", fdp, robot_features(POSE_NAMES), POSE_TO_EE), invalid,
-            ["asked for policy_type='3dfa', found a '3dfdp' checkpoint"]),
+            ("3dfa", fdp, robot_features(POSE_NAMES), POSE_TO_EE),
+            invalid,
+            ["asked for policy_type='3dfa', found a '3dfdp' checkpoint"],
+        ),
         "camera without depth": (
-            ("3dfdp", fdp, robot_features(STATE_NAMES, depth=False)), invalid,
-            [f"'observation.images.{CAM}_depth': expected a ({H}, {W}, 1) uint16 depth map in millimetres "
-             "(H, W, 1: a LeRobot camera with use_depth=true), found no such robot feature",
-             f"observation.images.{CAM} ({H}, {W}, 3)"]),
+            ("3dfdp", fdp, robot_features(STATE_NAMES, depth=False)),
+            invalid,
+            [
+                f"'observation.images.{CAM}_depth': expected a ({H}, {W}, 1) uint16 depth map in millimetres "
+                "(H, W, 1: a LeRobot camera with use_depth=true), found no such robot feature",
+                f"observation.images.{CAM} ({H}, {W}, 3)",
+            ],
+        ),
         "camera at another resolution": (
-            ("h3dp", checkpoints["h3dp"], robot_features(STATE_NAMES, h=48, w=64)), invalid,
-            [f"'observation.images.{CAM}': expected a ({H}, {W}, 3) uint8 RGB frame (H, W, 3), "
-             "found shape (48, 64, 3)"]),
+            ("h3dp", checkpoints["h3dp"], robot_features(STATE_NAMES, h=48, w=64)),
+            invalid,
+            [
+                f"'observation.images.{CAM}': expected a ({H}, {W}, 3) uint8 RGB frame (H, W, 3), "
+                "found shape (48, 64, 3)"
+            ],
+        ),
         "pose not mapped": (
-            ("3dfa", checkpoints["3dfa"], robot_features(POSE_NAMES)), invalid,
-            ["'observation.ee_pose': expected 8 floats, found no such robot feature",
-             '--rename_map=\'{"observation.state": "observation.ee_pose"}\'']),
+            ("3dfa", checkpoints["3dfa"], robot_features(POSE_NAMES)),
+            invalid,
+            [
+                "'observation.ee_pose': expected 8 floats, found no such robot feature",
+                '--rename_map=\'{"observation.state": "observation.ee_pose"}\'',
+            ],
+        ),
     }
     for name, (args, code, fragments) in cases.items():
         client = Client(server.address)
@@ -439,23 +491,38 @@ def test_bad_observations_get_clear_errors_and_the_server_keeps_serving(server, 
     depth = good[depth_key]
     cases = {  # name: (observation, the call that fails, fragments of the message)
         "missing depth": (
-            {k: v for k, v in good.items() if k != depth_key}, "SendObservations",
-            [f"observation '{depth_key}' (observation.images.{depth_key}): expected a ({H}, {W}, 1)",
-             "found no such key", f"'{CAM}'"]),
+            {k: v for k, v in good.items() if k != depth_key},
+            "SendObservations",
+            [
+                f"observation '{depth_key}' (observation.images.{depth_key}): expected a ({H}, {W}, 1)",
+                "found no such key",
+                f"'{CAM}'",
+            ],
+        ),
         "wrong image shape": (
-            {**good, CAM: good[CAM][:24]}, "SendObservations",
-            [f"observation '{CAM}' (observation.images.{CAM}): expected a ({H}, {W}, 3) uint8 RGB frame "
-             f"(H, W, 3), found shape (24, {W}, 3) uint8"]),
+            {**good, CAM: good[CAM][:24]},
+            "SendObservations",
+            [
+                f"observation '{CAM}' (observation.images.{CAM}): expected a ({H}, {W}, 3) uint8 RGB frame "
+                f"(H, W, 3), found shape (24, {W}, 3) uint8"
+            ],
+        ),
         "depth in metres": (
-            {**good, depth_key: depth.astype(np.float32) / 1000}, "SendObservations",
-            ["uint16 depth map in millimetres", f"found shape ({H}, {W}, 1) float32"]),
+            {**good, depth_key: depth.astype(np.float32) / 1000},
+            "SendObservations",
+            ["uint16 depth map in millimetres", f"found shape ({H}, {W}, 1) float32"],
+        ),
         "missing float": (
-            {k: v for k, v in good.items() if k != "gripper"}, "SendObservations",
-            ["observation.state: expected the robot's 4 floats", "found no ['gripper']"]),
+            {k: v for k, v in good.items() if k != "gripper"},
+            "SendObservations",
+            ["observation.state: expected the robot's 4 floats", "found no ['gripper']"],
+        ),
         # fits the robot's features, but its preprocessor refuses it: the error comes back from GetActions
         "depth without any return": (
-            {**good, depth_key: np.zeros_like(depth)}, "GetActions",
-            [f"observation.images.{depth_key}: expected at least one pixel > 0 per depth map"]),
+            {**good, depth_key: np.zeros_like(depth)},
+            "GetActions",
+            [f"observation.images.{depth_key}: expected at least one pixel > 0 per depth map"],
+        ),
     }
     for name, (raw, failing, fragments) in cases.items():
         client = Client(server.address)
@@ -482,19 +549,25 @@ def _ee_robot(seed: int) -> dict:
     g = np.random.default_rng(seed)
     quat = g.normal(size=4)
     pose = np.concatenate([g.uniform(-0.1, 0.1, 3), quat / np.linalg.norm(quat), [g.uniform(0, 1)]])
-    return {**{n: float(v) for n, v in zip(POSE_NAMES, pose, strict=True)},
-            CAM: g.integers(0, 256, (H, W, 3), dtype=np.uint8),
-            f"{CAM}_depth": g.integers(900, 1100, (H, W, 1)).astype(np.uint16), "task": ""}
+    return {
+        **{n: float(v) for n, v in zip(POSE_NAMES, pose, strict=True)},
+        CAM: g.integers(0, 256, (H, W, 3), dtype=np.uint8),
+        f"{CAM}_depth": g.integers(900, 1100, (H, W, 1)).astype(np.uint16),
+        "task": "",
+    }
 
 
 def test_server_side_ensembling_is_3dfas_own_for_a_latest_only_client(servers, checkpoints, tmp_path):
     """3dfa ee_quat checkpoint, a server with --temporal_ensemble_coeff and --rename_map; a client that asks
     for a horizon-long chunk every n_action_steps and executes the newest action it has for each step
     (LeRobot's latest_only) executes what 3dfa's select_action does with the same temporal_ensemble_coeff."""
-    cfg = fa_t.small_config(cams=(CAM,), calibration=False, ee_dim=8, action_dim=8, horizon=EE_HORIZON,
-                            n_action_steps=EE_STEPS)
-    cfg.calibration = {"convention": "opencv", "cameras": {CAM: {
-        "intrinsics": fa_t.camera_k().tolist(), "world_from_camera": np.eye(4).tolist()}}}
+    cfg = fa_t.small_config(
+        cams=(CAM,), calibration=False, ee_dim=8, action_dim=8, horizon=EE_HORIZON, n_action_steps=EE_STEPS
+    )
+    cfg.calibration = {
+        "convention": "opencv",
+        "cameras": {CAM: {"intrinsics": fa_t.camera_k().tolist(), "world_from_camera": np.eye(4).tolist()}},
+    }
     torch.manual_seed(0)
     stats = fa_t.action_stats(8)
     path = _save_checkpoint(FlowMatchActor3DPolicy(cfg, dataset_stats=stats), stats, tmp_path / "3dfa_ee")
@@ -525,15 +598,19 @@ def test_server_side_ensembling_is_3dfas_own_for_a_latest_only_client(servers, c
     assert torch.equal(served[:EE_STEPS], unensembled[:EE_STEPS])
     assert ((served[EE_STEPS:] - unensembled[EE_STEPS:]).abs().amax(1) > 1e-4).all()
     assert err.code() == grpc.StatusCode.FAILED_PRECONDITION
-    for fragment in ("--temporal_ensemble_coeff=0.1: expected a 3dfa checkpoint with end-effector pose",
-                     "found a h3dp checkpoint"):
+    for fragment in (
+        "--temporal_ensemble_coeff=0.1: expected a 3dfa checkpoint with end-effector pose",
+        "found a h3dp checkpoint",
+    ):
         assert fragment in err.details(), err.details()
 
 
 def test_timestep_ensembler_averages_every_prediction_of_a_step_and_resets_on_gaps():
     def chunk(start, values):
-        return [TimedAction(timestamp=0.0, timestep=start + i, action=torch.full((8,), float(v)))
-                for i, v in enumerate(values)]
+        return [
+            TimedAction(timestamp=0.0, timestep=start + i, action=torch.full((8,), float(v)))
+            for i, v in enumerate(values)
+        ]
 
     def firsts(actions):
         return [float(a.get_action()[0]) for a in actions]

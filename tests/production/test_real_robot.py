@@ -20,8 +20,8 @@ import torch
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policy types and processor steps)
 from lerobot_flowpolicies.integration import keys
-from lerobot_flowpolicies.spatial.calibration import load_calibration_file
 from lerobot_flowpolicies.integration.processor_steps import DepthToMetresStep
+from lerobot_flowpolicies.spatial.calibration import load_calibration_file
 from tests.conftest import run_cli
 from tests.production.real_robot_data import (
     REAL_REPO_ID,
@@ -34,18 +34,45 @@ from tests.production.real_robot_data import (
 FLOW_REPO_ID = "local/real_robot_like_flow"
 # 3dfdp's default workspace box (Meta-World): flow queries are chosen inside it, like the cloud's points.
 BOUNDS_MIN, BOUNDS_MAX = [-0.55, 0.3, 0.005], [0.38, 0.97, 0.8]
-COMMON_TRAIN_ARGS = ["--policy.device=cpu", "--policy.push_to_hub=false", "--steps=2", "--batch_size=2",
-                     "--num_workers=0", "--save_freq=2", "--log_freq=1", "--wandb.enable=false"]
+COMMON_TRAIN_ARGS = [
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--steps=2",
+    "--batch_size=2",
+    "--num_workers=0",
+    "--save_freq=2",
+    "--log_freq=1",
+    "--wandb.enable=false",
+]
 # Tiny models, as in tests/policies/*'s end-to-end tests.
 POLICY_ARGS = {
-    "3dfdp": ["--policy.down_dims=[32,64]", "--policy.flow_transformer_dim=32", "--policy.flow_transformer_layers=1",
-              "--policy.flow_transformer_heads=4", "--policy.num_inference_steps=2", "--policy.n_groups=4",
-              "--policy.action_flow_source=predicted", "--policy.num_points=256"],
-    "3dfa": ["--policy.backbone=resnet18", "--policy.backbone_num_stages=2", "--policy.use_group_norm=true",
-             "--policy.num_self_attn_layers=1", "--policy.horizon=8", "--policy.n_action_steps=4"],
-    "h3dp": ["--policy.encoder_channels=[4,8]", "--policy.codebook_size=32", "--policy.codebook_dim=16",
-             "--policy.scales=[[1,1],[2,2],[3,3],[4,4]]", "--policy.down_dims=[16,32]", "--policy.n_groups=4",
-             "--policy.num_inference_steps=4"],
+    "3dfdp": [
+        "--policy.down_dims=[32,64]",
+        "--policy.flow_transformer_dim=32",
+        "--policy.flow_transformer_layers=1",
+        "--policy.flow_transformer_heads=4",
+        "--policy.num_inference_steps=2",
+        "--policy.n_groups=4",
+        "--policy.action_flow_source=predicted",
+        "--policy.num_points=256",
+    ],
+    "3dfa": [
+        "--policy.backbone=resnet18",
+        "--policy.backbone_num_stages=2",
+        "--policy.use_group_norm=true",
+        "--policy.num_self_attn_layers=1",
+        "--policy.horizon=8",
+        "--policy.n_action_steps=4",
+    ],
+    "h3dp": [
+        "--policy.encoder_channels=[4,8]",
+        "--policy.codebook_size=32",
+        "--policy.codebook_dim=16",
+        "--policy.scales=[[1,1],[2,2],[3,3],[4,4]]",
+        "--policy.down_dims=[16,32]",
+        "--policy.n_groups=4",
+        "--policy.num_inference_steps=4",
+    ],
 }
 NEEDS_CALIBRATION = {"3dfdp", "3dfa"}
 
@@ -69,8 +96,12 @@ def real_robot_with_flow(real_robot, metaworld_dataset) -> SimpleNamespace:
     add_flow_labels_from_tracks(
         LeRobotDataset(REAL_REPO_ID, root=real_robot.root),
         {ep: (t["tracks"], t["visible"]) for ep, t in tracks.items()},
-        real_robot.camera, real_robot.calibration, root, repo_id=FLOW_REPO_ID,
-        bounds_min=BOUNDS_MIN, bounds_max=BOUNDS_MAX,
+        real_robot.camera,
+        real_robot.calibration,
+        root,
+        repo_id=FLOW_REPO_ID,
+        bounds_min=BOUNDS_MIN,
+        bounds_max=BOUNDS_MAX,
     )
     return SimpleNamespace(root=root, tracks=tracks)
 
@@ -93,10 +124,24 @@ def trained(real_robot, request):
                 shutil.copy(real_robot.calibration, calib)
                 extra = [f"--policy.calibration_file={calib}"]
             out = real_robot.base / f"train_{policy}"
-            proc = run_cli(["lerobot-train", f"--policy.type={policy}", f"--dataset.repo_id={repo_id}",
-                            f"--dataset.root={root}", f"--output_dir={out}", *COMMON_TRAIN_ARGS,
-                            *POLICY_ARGS[policy], *extra], timeout=600)
-            cache[policy] = (out / "checkpoints" / "last" / "pretrained_model", calib, proc.stdout + proc.stderr)
+            proc = run_cli(
+                [
+                    "lerobot-train",
+                    f"--policy.type={policy}",
+                    f"--dataset.repo_id={repo_id}",
+                    f"--dataset.root={root}",
+                    f"--output_dir={out}",
+                    *COMMON_TRAIN_ARGS,
+                    *POLICY_ARGS[policy],
+                    *extra,
+                ],
+                timeout=600,
+            )
+            cache[policy] = (
+                out / "checkpoints" / "last" / "pretrained_model",
+                calib,
+                proc.stdout + proc.stderr,
+            )
         return cache[policy]
 
     return train
@@ -110,9 +155,18 @@ def test_real_robot_dataset_has_only_what_a_robot_records(real_robot, metaworld_
 
     cam = real_robot.camera
     ds = LeRobotDataset(REAL_REPO_ID, root=real_robot.root)
-    user_keys = {k for k in ds.meta.features if k not in ("timestamp", "frame_index", "episode_index", "index",
-                                                             "task_index")}
-    assert user_keys == {keys.OBS_STATE, keys.OBS_EE_POSE, keys.ACTION, keys.rgb_key(cam), keys.depth_key(cam)}
+    user_keys = {
+        k
+        for k in ds.meta.features
+        if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
+    }
+    assert user_keys == {
+        keys.OBS_STATE,
+        keys.OBS_EE_POSE,
+        keys.ACTION,
+        keys.rgb_key(cam),
+        keys.depth_key(cam),
+    }
     depth_ft = ds.meta.features[keys.depth_key(cam)]
     assert ds.meta.features[keys.rgb_key(cam)]["dtype"] == "video" and depth_ft["dtype"] == "video"
     assert depth_ft["info"]["is_depth_map"] is True and depth_ft["info"]["depth_unit"] == "mm"
@@ -146,15 +200,21 @@ def test_uint16_png_depth_round_trips_exactly(metaworld_dataset, tmp_path):
     assert ds.meta.features[keys.depth_key(cam)]["dtype"] == "image"
     data, _, _ = read_fixture(metaworld_dataset)
     for i in (0, 50, 150):
-        assert np.array_equal(ds[i][keys.depth_key(cam)][0].numpy(),
-                              metres_to_sensor_mm(data[keys.depth_key(cam)][i]).astype(np.float32))
+        assert np.array_equal(
+            ds[i][keys.depth_key(cam)][0].numpy(),
+            metres_to_sensor_mm(data[keys.depth_key(cam)][i]).astype(np.float32),
+        )
 
 
 def test_flow_labels_from_tracks_follow_the_true_motion(real_robot, real_robot_with_flow):
     """Lifted ideal tracks land on the simulator's true positions; the columns are stored per (episode, frame)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_flowpolicies.data.flow_from_tracks import episode_depth_metres, flow_labels_from_points, lift_tracks
+    from lerobot_flowpolicies.data.flow_from_tracks import (
+        episode_depth_metres,
+        flow_labels_from_points,
+        lift_tracks,
+    )
 
     cam = real_robot.camera
     ds = LeRobotDataset(FLOW_REPO_ID, root=real_robot_with_flow.root)
@@ -189,8 +249,17 @@ def test_lerobot_train_on_real_robot_data(policy, trained, real_robot):
     assert (ckpt / "model.safetensors").is_file()
     cfg = json.loads((ckpt / "config.json").read_text())
     cam = real_robot.camera
-    assert not any(k.startswith(("observation.intrinsics", "observation.extrinsics", keys.OBS_POINT_CLOUD,
-                                 "observation.scene_flow")) for k in cfg["input_features"])
+    assert not any(
+        k.startswith(
+            (
+                "observation.intrinsics",
+                "observation.extrinsics",
+                keys.OBS_POINT_CLOUD,
+                "observation.scene_flow",
+            )
+        )
+        for k in cfg["input_features"]
+    )
     assert keys.depth_key(cam) in cfg["input_features"]
     if policy in NEEDS_CALIBRATION:
         # the checkpoint carries the calibration itself, not only the training machine's path to it
@@ -210,9 +279,15 @@ def test_lerobot_train_on_real_robot_data(policy, trained, real_robot):
 
 @pytest.mark.slow
 def test_3dfdp_without_flow_labels_says_what_is_needed_and_trains_flow_free(real_robot):
-    args = ["lerobot-train", "--policy.type=3dfdp", f"--dataset.repo_id={REAL_REPO_ID}",
-            f"--dataset.root={real_robot.root}", f"--policy.calibration_file={real_robot.calibration}",
-            *COMMON_TRAIN_ARGS, *POLICY_ARGS["3dfdp"]]
+    args = [
+        "lerobot-train",
+        "--policy.type=3dfdp",
+        f"--dataset.repo_id={REAL_REPO_ID}",
+        f"--dataset.root={real_robot.root}",
+        f"--policy.calibration_file={real_robot.calibration}",
+        *COMMON_TRAIN_ARGS,
+        *POLICY_ARGS["3dfdp"],
+    ]
     proc = run_cli([*args, f"--output_dir={real_robot.base / 'noflow_fail'}"], check=False, timeout=600)
     assert proc.returncode != 0
     err = proc.stdout + proc.stderr
@@ -220,7 +295,9 @@ def test_3dfdp_without_flow_labels_says_what_is_needed_and_trains_flow_free(real
     assert "flow_from_tracks.add_flow_labels_from_tracks" in err and "--policy.use_flow=false" in err
     out = real_robot.base / "noflow"
     run_cli([*args, "--policy.use_flow=false", f"--output_dir={out}"], timeout=600)
-    assert json.loads((out / "checkpoints/last/pretrained_model/config.json").read_text())["use_flow"] is False
+    assert (
+        json.loads((out / "checkpoints/last/pretrained_model/config.json").read_text())["use_flow"] is False
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,8 +317,10 @@ def _robot_observation(policy: str, metaworld_dataset: Path, cam: str, frame: in
         names, values = ["hand_x", "hand_y", "hand_z", "gripper"], data[keys.OBS_STATE][frame]
         rename = {}
     rgb = data[keys.rgb_key(cam)][frame]
-    depth = metres_to_sensor_mm(data[keys.depth_key(cam)][frame])[..., None]  # (H, W, 1) uint16 mm, as RealSense
-    hw = {**{n: float for n in names}, cam: rgb.shape, f"{cam}_depth": depth.shape}
+    depth = metres_to_sensor_mm(data[keys.depth_key(cam)][frame])[
+        ..., None
+    ]  # (H, W, 1) uint16 mm, as RealSense
+    hw = {**dict.fromkeys(names, float), cam: rgb.shape, f"{cam}_depth": depth.shape}
     raw = {**{n: float(v) for n, v in zip(names, values)}, cam: rgb, f"{cam}_depth": depth}
     return hw, raw, rename
 
@@ -265,9 +344,13 @@ def test_single_observation_inference_like_lerobot_rollout(policy, trained, real
     pol.eval()
     hw, raw, rename = _robot_observation(policy, metaworld_dataset, real_robot.camera)
     pre, post = make_pre_post_processors(
-        policy_cfg=cfg, pretrained_path=cfg.pretrained_path, dataset_stats=None,
-        preprocessor_overrides={"device_processor": {"device": "cpu"},
-                                "rename_observations_processor": {"rename_map": rename}},
+        policy_cfg=cfg,
+        pretrained_path=cfg.pretrained_path,
+        dataset_stats=None,
+        preprocessor_overrides={
+            "device_processor": {"device": "cpu"},
+            "rename_observations_processor": {"rename_map": rename},
+        },
     )
     # lerobot.rollout.inference.sync: build_dataset_frame -> prepare_observation_for_inference -> pre -> policy -> post
     features = hw_to_dataset_features(hw, "observation", use_video=True)
@@ -281,7 +364,9 @@ def test_single_observation_inference_like_lerobot_rollout(policy, trained, real
             return post(pol.select_action(pre(observation)))
 
     def batched():  # fresh tensors for every call: the pipeline may replace values in the dict it gets
-        return prepare_observation_for_inference(dict(frame), torch.device("cpu"), "open the drawer", "real_arm")
+        return prepare_observation_for_inference(
+            dict(frame), torch.device("cpu"), "open the drawer", "real_arm"
+        )
 
     action = act(batched())
     assert action.shape == (1, 4) and torch.isfinite(action).all()

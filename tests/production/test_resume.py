@@ -13,10 +13,16 @@ from pathlib import Path
 
 import pytest
 import torch
+from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policies and installs the patches)
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot_flowpolicies.integration.keys import OBS_POINT_CLOUD, OBS_STATE, depth_key, extrinsics_key, intrinsics_key
+from lerobot_flowpolicies.integration.keys import (
+    OBS_POINT_CLOUD,
+    OBS_STATE,
+    depth_key,
+    extrinsics_key,
+    intrinsics_key,
+)
 from tests.conftest import run_cli
 from tests.production.record_train import read_step_log, train_args
 
@@ -26,7 +32,11 @@ POLICIES = ["3dfdp", "3dfa", "h3dp"]
 
 def recorded_train(args: list[str], log_base: Path, env: dict | None = None) -> dict[int, dict]:
     """Run lerobot-train (through the step recorder) and return {step: {"loss", "state_sha256", ...}}."""
-    run_cli(["python", str(RECORDER), *args], timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(log_base), **(env or {})})
+    run_cli(
+        ["python", str(RECORDER), *args],
+        timeout=600,
+        env={"FLOWPOLICIES_STEP_LOG": str(log_base), **(env or {})},
+    )
     return read_step_log(log_base)
 
 
@@ -70,43 +80,71 @@ def test_3dfdp_metric_inputs_stay_metric_in_the_normalizer_lerobot_rebuilds_on_r
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.processor.converters import batch_to_transition, transition_to_batch
 
-    from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
-    from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import make_3dfdp_pre_post_processors
+    from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import (
+        FlowDiffusion3DConfig,
+    )
+    from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import (
+        make_3dfdp_pre_post_processors,
+    )
 
     cam = "corner2"
     # as make_policy types them from a dataset: every non-image observation is STATE
     feats = {OBS_STATE: PolicyFeature(FeatureType.STATE, (4,))}
     if from_depth:
-        feats |= {depth_key(cam): PolicyFeature(FeatureType.VISUAL, (1, 8, 8)),
-                  intrinsics_key(cam): PolicyFeature(FeatureType.STATE, (3, 3)),
-                  extrinsics_key(cam): PolicyFeature(FeatureType.STATE, (4, 4))}
+        feats |= {
+            depth_key(cam): PolicyFeature(FeatureType.VISUAL, (1, 8, 8)),
+            intrinsics_key(cam): PolicyFeature(FeatureType.STATE, (3, 3)),
+            extrinsics_key(cam): PolicyFeature(FeatureType.STATE, (4, 4)),
+        }
     else:
         feats[OBS_POINT_CLOUD] = PolicyFeature(FeatureType.STATE, (64, 6))
-    cfg = FlowDiffusion3DConfig(device="cpu", push_to_hub=False, input_features=feats,
-                                output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    cfg = FlowDiffusion3DConfig(
+        device="cpu",
+        push_to_hub=False,
+        input_features=feats,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+    )
     cfg.validate_features()
     for key, ft in cfg.input_features.items():
-        expected = FeatureType.STATE if key == OBS_STATE else (FeatureType.VISUAL if key == depth_key(cam) else FeatureType.ENV)
+        expected = (
+            FeatureType.STATE
+            if key == OBS_STATE
+            else (FeatureType.VISUAL if key == depth_key(cam) else FeatureType.ENV)
+        )
         assert ft.type is expected, key
 
     def span(shape, lo, hi):
         return {"min": torch.full(shape, lo), "max": torch.full(shape, hi)}
 
-    stats = {OBS_STATE: span((4,), -2.0, 2.0), "action": span((4,), -1.0, 1.0), OBS_POINT_CLOUD: span((6,), 0.0, 0.1),
-             intrinsics_key(cam): span((3,), 0.0, 10.0), extrinsics_key(cam): span((4,), -3.0, 3.0)}
+    stats = {
+        OBS_STATE: span((4,), -2.0, 2.0),
+        "action": span((4,), -1.0, 1.0),
+        OBS_POINT_CLOUD: span((6,), 0.0, 0.1),
+        intrinsics_key(cam): span((3,), 0.0, 10.0),
+        extrinsics_key(cam): span((4,), -3.0, 3.0),
+    }
     pre, post = make_3dfdp_pre_post_processors(cfg, dataset_stats=stats)
     pre.save_pretrained(tmp_path)
     post.save_pretrained(tmp_path)
     # lerobot_train.py's preprocessor_overrides when resuming (stats come from the checkpoint)
-    overrides = {"device_processor": {"device": "cpu"},
-                 "normalizer_processor": {"features": {**cfg.input_features, **cfg.output_features},
-                                          "norm_map": cfg.normalization_mapping},
-                 "rename_observations_processor": {"rename_map": {}}}
-    resumed, _ = make_pre_post_processors(cfg, pretrained_path=str(tmp_path), preprocessor_overrides=overrides)
+    overrides = {
+        "device_processor": {"device": "cpu"},
+        "normalizer_processor": {
+            "features": {**cfg.input_features, **cfg.output_features},
+            "norm_map": cfg.normalization_mapping,
+        },
+        "rename_observations_processor": {"rename_map": {}},
+    }
+    resumed, _ = make_pre_post_processors(
+        cfg, pretrained_path=str(tmp_path), preprocessor_overrides=overrides
+    )
     normalizer = next(s for s in resumed.steps if type(s).__name__ == "NormalizerProcessorStep")
     batch = {OBS_STATE: torch.full((1, 4), 1.0), "action": torch.zeros(1, 4)}
-    metric = {OBS_POINT_CLOUD: torch.rand(1, 64, 6), intrinsics_key(cam): torch.rand(1, 3, 3),
-              extrinsics_key(cam): torch.rand(1, 4, 4)}
+    metric = {
+        OBS_POINT_CLOUD: torch.rand(1, 64, 6),
+        intrinsics_key(cam): torch.rand(1, 3, 3),
+        extrinsics_key(cam): torch.rand(1, 4, 4),
+    }
     out = transition_to_batch(normalizer(batch_to_transition({**batch, **metric})))
     assert torch.allclose(out[OBS_STATE], torch.full((1, 4), 0.5))  # min-max [-2, 2] -> [-1, 1]
     for key, value in metric.items():
@@ -125,7 +163,9 @@ def straight_runs(metaworld_dataset, tmp_path_factory):
         if policy_type not in cache:
             root = tmp_path_factory.mktemp(f"straight_{policy_type}")
             out = root / "train"
-            log = recorded_train(train_args(policy_type, metaworld_dataset, out, steps=4, save_freq=2), root / "steps")
+            log = recorded_train(
+                train_args(policy_type, metaworld_dataset, out, steps=4, save_freq=2), root / "steps"
+            )
             assert sorted(log) == [1, 2, 3, 4]
             cache[policy_type] = (out, log)
         return cache[policy_type]
@@ -149,7 +189,9 @@ def test_resumed_run_continues_the_uninterrupted_run_exactly(policy_type, straig
         # every parameter and buffer (EMA copy, step counters, codebook use) equal, bit for bit
         assert resumed[step]["state_sha256"] == straight[step]["state_sha256"], step
     last = Path("checkpoints") / "000004" / "pretrained_model"
-    assert (tmp_path / "resumed" / last / "model.safetensors").read_bytes() == (straight_dir / last / "model.safetensors").read_bytes()
+    assert (tmp_path / "resumed" / last / "model.safetensors").read_bytes() == (
+        straight_dir / last / "model.safetensors"
+    ).read_bytes()
     cfg = json.loads((tmp_path / "resumed" / last / "train_config.json").read_text())
     assert cfg["resume"] is True and cfg["steps"] == 4
 
@@ -158,7 +200,10 @@ def test_resumed_run_continues_the_uninterrupted_run_exactly(policy_type, straig
 def test_without_the_rng_fix_the_resumed_run_drifts(straight_runs, tmp_path):
     """Shows the patch is what makes resume exact (if LeRobot fixes this upstream, drop the patch)."""
     straight_dir, straight = straight_runs("h3dp")
-    resumed = recorded_train(resume_args(straight_dir, tmp_path / "resumed"), tmp_path / "steps",
-                             env={"FLOWPOLICIES_DISABLE_RESUME_RNG_PATCH": "1"})
+    resumed = recorded_train(
+        resume_args(straight_dir, tmp_path / "resumed"),
+        tmp_path / "steps",
+        env={"FLOWPOLICIES_DISABLE_RESUME_RNG_PATCH": "1"},
+    )
     assert resumed[3]["loss"] != straight[3]["loss"]
     assert resumed[3]["state_sha256"] != straight[3]["state_sha256"]

@@ -218,9 +218,13 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.action_flow_source not in ACTION_FLOW_SOURCES:
-            raise ValueError(f"action_flow_source must be one of {ACTION_FLOW_SOURCES}, got {self.action_flow_source!r}")
+            raise ValueError(
+                f"action_flow_source must be one of {ACTION_FLOW_SOURCES}, got {self.action_flow_source!r}"
+            )
         if self.flow_normalization not in FLOW_NORMALIZATIONS:
-            raise ValueError(f"flow_normalization must be one of {FLOW_NORMALIZATIONS}, got {self.flow_normalization!r}")
+            raise ValueError(
+                f"flow_normalization must be one of {FLOW_NORMALIZATIONS}, got {self.flow_normalization!r}"
+            )
         if self.query_points not in QUERY_POINT_MODES:
             raise ValueError(f"query_points must be one of {QUERY_POINT_MODES}, got {self.query_points!r}")
         if self.query_pooling not in ("max", "mean"):
@@ -228,7 +232,9 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
         if self.prediction_type not in ("sample", "epsilon"):
             raise ValueError(f"prediction_type must be 'sample' or 'epsilon', got {self.prediction_type!r}")
         if self.noise_scheduler_type not in ("DDIM", "DDPM"):
-            raise ValueError(f"noise_scheduler_type must be 'DDIM' or 'DDPM', got {self.noise_scheduler_type!r}")
+            raise ValueError(
+                f"noise_scheduler_type must be 'DDIM' or 'DDPM', got {self.noise_scheduler_type!r}"
+            )
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) must be <= horizon - n_obs_steps + 1 "
@@ -236,7 +242,9 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
             )
         factor = 2 ** (len(self.down_dims) - 1)
         if self.horizon % factor:
-            raise ValueError(f"horizon ({self.horizon}) must be divisible by 2 ** (len(down_dims) - 1) = {factor}")
+            raise ValueError(
+                f"horizon ({self.horizon}) must be divisible by 2 ** (len(down_dims) - 1) = {factor}"
+            )
         if self.flow_transformer_dim % self.flow_transformer_heads:
             raise ValueError(
                 f"flow_transformer_dim ({self.flow_transformer_dim}) must be divisible by "
@@ -267,9 +275,7 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
         self.check_action_matches_checkpoint()
         feats = dict(self.input_features or {})
         if OBS_STATE not in feats:
-            raise ValueError(
-                f"3dfdp needs {OBS_STATE!r} among the input features; found {sorted(feats)}"
-            )
+            raise ValueError(f"3dfdp needs {OBS_STATE!r} among the input features; found {sorted(feats)}")
         keep = {OBS_STATE}
         if OBS_POINT_CLOUD in feats:
             shape = tuple(feats[OBS_POINT_CLOUD].shape)
@@ -296,7 +302,9 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
             for cam in cameras:
                 d_key = f"{IMAGES_PREFIX}{cam}{DEPTH_SUFFIX}"
                 if d_key not in feats:
-                    raise ValueError(f"point_cloud_cameras lists {cam!r} but {d_key!r} is not an input feature")
+                    raise ValueError(
+                        f"point_cloud_cameras lists {cam!r} but {d_key!r} is not an input feature"
+                    )
                 keep.add(d_key)
                 k_key, e_key = intrinsics_key(cam), extrinsics_key(cam)
                 if k_key in feats and e_key in feats:
@@ -308,18 +316,25 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
                     )
                 if self.use_point_cloud_rgb:
                     if rgb_key(cam) not in feats:
-                        raise ValueError(f"use_point_cloud_rgb=true but {rgb_key(cam)!r} is not an input feature")
+                        raise ValueError(
+                            f"use_point_cloud_rgb=true but {rgb_key(cam)!r} is not an input feature"
+                        )
                     keep.add(rgb_key(cam))
             self.point_cloud_cameras = list(cameras)
         # On resume and fine-tuning lerobot-train rebuilds the normalizer from *all* input features and
         # normalization_mapping (its preprocessor overrides): typed STATE, the point cloud and the camera
         # matrices would be min-max scaled there while the policy was trained on metres.
         self.input_features = {
-            k: v if k == OBS_STATE or v.type is not FeatureType.STATE else PolicyFeature(FeatureType.ENV, v.shape)
-            for k, v in feats.items() if k in keep and k not in SCENE_FLOW_KEYS
+            k: v
+            if k == OBS_STATE or v.type is not FeatureType.STATE
+            else PolicyFeature(FeatureType.ENV, v.shape)
+            for k, v in feats.items()
+            if k in keep and k not in SCENE_FLOW_KEYS
         }
         if not self.output_features or "action" not in self.output_features:
-            raise ValueError(f"3dfdp needs an 'action' output feature; found {sorted(self.output_features or {})}")
+            raise ValueError(
+                f"3dfdp needs an 'action' output feature; found {sorted(self.output_features or {})}"
+            )
 
     @property
     def state_dim(self) -> int:

@@ -9,15 +9,11 @@ from collections import deque
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F  # noqa: N812
-from torch import Tensor, nn
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
 
-from lerobot_flowpolicies.nn.ema import EMA, EMAInference
-from lerobot_flowpolicies.spatial.geometry import farthest_point_sampling, gather_points
 from lerobot_flowpolicies.integration.keys import (
     FLOW_DISPLACEMENTS,
     FLOW_QUERY_POINTS,
@@ -26,12 +22,14 @@ from lerobot_flowpolicies.integration.keys import (
     OBS_STATE,
     SCENE_FLOW_KEYS,
 )
+from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
+from lerobot_flowpolicies.nn.ema import EMA, EMAInference
 from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 from lerobot_flowpolicies.nn.point_encoder import PointNetEncoder, gather_query_features, knn_indices
-from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d, SinusoidalPosEmb
 from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import FlowDiffusion3DConfig
 from lerobot_flowpolicies.policies.flow_diffusion.flow_viz_hook import flow_renderer
+from lerobot_flowpolicies.spatial.geometry import farthest_point_sampling, gather_points
 
 MISSING_FLOW_HELP = (
     "record the dataset with scene-flow labels (`flowpolicies-record ... --scene_flow=true`), for a real-robot "
@@ -98,7 +96,10 @@ class AdaLNBlock(nn.Module):
         self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.ff = nn.Sequential(
-            nn.Linear(dim, dim * ff_mult), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(dim * ff_mult, dim)
+            nn.Linear(dim, dim * ff_mult),
+            nn.GELU(approximate="tanh"),
+            nn.Dropout(dropout),
+            nn.Linear(dim * ff_mult, dim),
         )
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
         nn.init.zeros_(self.modulation[-1].weight)
@@ -120,14 +121,28 @@ class QueryFlowDenoiser(nn.Module):
     -> (B, M, T_f, 3): the predicted noise (epsilon prediction) or clean flow (sample prediction).
     """
 
-    def __init__(self, flow_horizon: int, query_dim: int, global_dim: int, dim: int, layers: int, heads: int,
-                 ff_mult: int, dropout: float, timestep_embed_dim: int = 128):
+    def __init__(
+        self,
+        flow_horizon: int,
+        query_dim: int,
+        global_dim: int,
+        dim: int,
+        layers: int,
+        heads: int,
+        ff_mult: int,
+        dropout: float,
+        timestep_embed_dim: int = 128,
+    ):
         super().__init__()
         self.flow_horizon = flow_horizon
         self.flow_in = _mlp([flow_horizon * 3, dim, dim])
         self.query_in = _mlp([query_dim, dim, dim])
-        self.time_embed = nn.Sequential(SinusoidalPosEmb(timestep_embed_dim), nn.Linear(timestep_embed_dim, dim),
-                                        nn.Mish(), nn.Linear(dim, dim))
+        self.time_embed = nn.Sequential(
+            SinusoidalPosEmb(timestep_embed_dim),
+            nn.Linear(timestep_embed_dim, dim),
+            nn.Mish(),
+            nn.Linear(dim, dim),
+        )
         self.global_in = nn.Linear(global_dim, dim)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, ff_mult, dropout) for _ in range(layers))
         self.final_norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
@@ -136,8 +151,14 @@ class QueryFlowDenoiser(nn.Module):
         nn.init.zeros_(self.final_modulation[-1].weight)
         nn.init.zeros_(self.final_modulation[-1].bias)
 
-    def forward(self, noisy_flow: Tensor, timestep: Tensor, query_cond: Tensor, global_cond: Tensor,
-                query_mask: Tensor | None = None) -> Tensor:
+    def forward(
+        self,
+        noisy_flow: Tensor,
+        timestep: Tensor,
+        query_cond: Tensor,
+        global_cond: Tensor,
+        query_mask: Tensor | None = None,
+    ) -> Tensor:
         batch, num_queries = noisy_flow.shape[:2]
         if timestep.dim() == 0:
             timestep = timestep.expand(batch)
@@ -158,7 +179,9 @@ class PlanEncoder(nn.Module):
     and over the (valid) queries makes it independent of the query order.
     """
 
-    def __init__(self, channels: tuple[int, ...], kernel_size: int, include_query_xyz: bool, n_groups: int = 8):
+    def __init__(
+        self, channels: tuple[int, ...], kernel_size: int, include_query_xyz: bool, n_groups: int = 8
+    ):
         super().__init__()
         self.include_query_xyz = include_query_xyz
         layers: list[nn.Module] = []
@@ -171,7 +194,9 @@ class PlanEncoder(nn.Module):
         self.convs = nn.Sequential(*layers)
         self.out_dim = prev
 
-    def forward(self, flow: Tensor, query_points: Tensor | None = None, query_mask: Tensor | None = None) -> Tensor:
+    def forward(
+        self, flow: Tensor, query_points: Tensor | None = None, query_mask: Tensor | None = None
+    ) -> Tensor:
         batch, num_queries, horizon, _ = flow.shape
         x = flow
         if self.include_query_xyz:
@@ -196,23 +221,38 @@ class FlowDiffusion3DModel(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        self.point_encoder = PointNetEncoder(cfg.point_cloud_channels, cfg.pointnet_hidden_dims, cfg.encoder_output_dim)
+        self.point_encoder = PointNetEncoder(
+            cfg.point_cloud_channels, cfg.pointnet_hidden_dims, cfg.encoder_output_dim
+        )
         self.state_mlp = _mlp([cfg.state_dim, *cfg.state_mlp_dims])
         self.obs_feature_dim = (cfg.encoder_output_dim + cfg.state_mlp_dims[-1]) * cfg.n_obs_steps
         cond_dim = self.obs_feature_dim
         if cfg.use_flow:
-            self.query_encoder = _mlp([self.point_encoder.local_dim + 3, cfg.query_feature_dim, cfg.query_feature_dim])
+            self.query_encoder = _mlp(
+                [self.point_encoder.local_dim + 3, cfg.query_feature_dim, cfg.query_feature_dim]
+            )
             self.flow_denoiser = QueryFlowDenoiser(
-                cfg.flow_horizon, cfg.query_feature_dim, self.obs_feature_dim, cfg.flow_transformer_dim,
-                cfg.flow_transformer_layers, cfg.flow_transformer_heads, cfg.flow_transformer_ff_mult,
-                cfg.flow_dropout, cfg.diffusion_step_embed_dim,
+                cfg.flow_horizon,
+                cfg.query_feature_dim,
+                self.obs_feature_dim,
+                cfg.flow_transformer_dim,
+                cfg.flow_transformer_layers,
+                cfg.flow_transformer_heads,
+                cfg.flow_transformer_ff_mult,
+                cfg.flow_dropout,
+                cfg.diffusion_step_embed_dim,
             )
             self.plan_encoder = PlanEncoder(
                 cfg.plan_conv_channels, cfg.plan_conv_kernel_size, cfg.plan_include_query_xyz, cfg.n_groups
             )
             cond_dim += self.plan_encoder.out_dim
         self.action_unet = ConditionalUnet1d(
-            cfg.action_dim, cond_dim, tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups, cfg.diffusion_step_embed_dim
+            cfg.action_dim,
+            cond_dim,
+            tuple(cfg.down_dims),
+            cfg.kernel_size,
+            cfg.n_groups,
+            cfg.diffusion_step_embed_dim,
         )
         # metres per normalized flow unit; overwritten from dataset stats or by the loaded checkpoint
         self.register_buffer("flow_scale", torch.tensor([float(cfg.flow_scale)]))
@@ -222,8 +262,14 @@ class FlowDiffusion3DModel(nn.Module):
     def _scheduler(self):
         c = self.config
         return make_noise_scheduler(
-            c.noise_scheduler_type, c.num_train_timesteps, c.beta_schedule, c.prediction_type,
-            c.clip_sample, c.clip_sample_range, c.beta_start, c.beta_end,
+            c.noise_scheduler_type,
+            c.num_train_timesteps,
+            c.beta_schedule,
+            c.prediction_type,
+            c.clip_sample,
+            c.clip_sample_range,
+            c.beta_start,
+            c.beta_end,
         )
 
     def set_flow_scale_from_stats(self, dataset_stats: dict | None) -> None:
@@ -252,7 +298,9 @@ class FlowDiffusion3DModel(nn.Module):
 
     def query_features(self, query_points: Tensor, cloud: Tensor, local: Tensor) -> Tensor:
         c = self.config
-        pooled = gather_query_features(query_points, cloud, local, min(c.query_knn, cloud.shape[1]), c.query_pooling)
+        pooled = gather_query_features(
+            query_points, cloud, local, min(c.query_knn, cloud.shape[1]), c.query_pooling
+        )
         return self.query_encoder(torch.cat([pooled, query_points[..., :3]], dim=-1))
 
     # -- diffusion helpers ---------------------------------------------------------------
@@ -264,21 +312,32 @@ class FlowDiffusion3DModel(nn.Module):
     def _target(self, clean: Tensor, noise: Tensor) -> Tensor:
         return clean if self.config.prediction_type == "sample" else noise
 
-    def sample_flow(self, query_cond: Tensor, global_cond: Tensor, query_mask: Tensor | None = None,
-                    noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+    def sample_flow(
+        self,
+        query_cond: Tensor,
+        global_cond: Tensor,
+        query_mask: Tensor | None = None,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
         """Reverse DDIM over the normalized flow -> (B, M, T_f, 3)."""
         batch, num_queries = query_cond.shape[:2]
         shape = (batch, num_queries, self.config.flow_horizon, 3)
-        sample = noise if noise is not None else torch.randn(shape, device=query_cond.device, generator=generator)
+        sample = (
+            noise if noise is not None else torch.randn(shape, device=query_cond.device, generator=generator)
+        )
         sched = self.flow_scheduler
         sched.set_timesteps(self.config.num_inference_steps)
         for t in sched.timesteps:
-            out = self.flow_denoiser(sample, t.to(sample.device).expand(batch), query_cond, global_cond, query_mask)
+            out = self.flow_denoiser(
+                sample, t.to(sample.device).expand(batch), query_cond, global_cond, query_mask
+            )
             sample = sched.step(out, t, sample, generator=generator).prev_sample
         return sample
 
-    def sample_actions(self, cond: Tensor, noise: Tensor | None = None,
-                       generator: torch.Generator | None = None) -> Tensor:
+    def sample_actions(
+        self, cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         batch = cond.shape[0]
         shape = (batch, self.config.horizon, self.config.action_dim)
         sample = noise if noise is not None else torch.randn(shape, device=cond.device, generator=generator)
@@ -313,7 +372,9 @@ class FlowDiffusion3DModel(nn.Module):
                 use_pred = torch.rand(flow_gt.shape[0], device=flow_gt.device) < predicted_flow_prob
                 if bool(use_pred.any()):
                     with torch.no_grad():
-                        sampled = self.sample_flow(query_cond.detach()[use_pred], global_cond.detach()[use_pred])
+                        sampled = self.sample_flow(
+                            query_cond.detach()[use_pred], global_cond.detach()[use_pred]
+                        )
                     plan_flow = flow_gt.clone()
                     plan_flow[use_pred] = sampled
                 info["predicted_flow_fraction"] = float(use_pred.float().mean())
@@ -357,7 +418,9 @@ class FlowDiffusion3DModel(nn.Module):
                 f"got {tuple(batch[FLOW_DISPLACEMENTS].shape)} (set --policy.flow_horizon to the recorder's T_f)"
             )
         if valid.shape[1:] != (tf, m):
-            raise ValueError(f"{FLOW_VALID!r}: expected (B, [n_obs_steps,] {tf}, {m}), got {tuple(batch[FLOW_VALID].shape)}")
+            raise ValueError(
+                f"{FLOW_VALID!r}: expected (B, [n_obs_steps,] {tf}, {m}), got {tuple(batch[FLOW_VALID].shape)}"
+            )
         valid = valid.to(disp.dtype).transpose(1, 2)  # (B, M, T_f)
         flow = disp.transpose(1, 2) / self.flow_scale  # (B, M, T_f, 3)
         if cfg.clip_sample:
@@ -366,9 +429,14 @@ class FlowDiffusion3DModel(nn.Module):
 
     # -- inference -----------------------------------------------------------------------
     @torch.no_grad()
-    def generate(self, batch: dict[str, Tensor], noise: Tensor | None = None, flow_noise: Tensor | None = None,
-                 generator: torch.Generator | None = None,
-                 query_points: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor] | None]:
+    def generate(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        flow_noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        query_points: Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor] | None]:
         """-> action chunk (B, horizon, action_dim) normalized, and the predicted flow (metres) or None.
 
         ``query_points`` (B, M, 3): where to predict the flow (tracked queries); None = FPS on the current cloud.
@@ -403,13 +471,22 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
     name = "3dfdp"
     paper = PaperInfo(
         title="3D Flow Diffusion Policy: Visuomotor Policy Learning via Generating Flow in 3D Space",
-        authors=("Sangjun Noh", "Dongwoo Nam", "Kangmin Kim", "Geonhyup Lee", "Yeonguk Yu", "Raeyoung Kang",
-                 "Kyoobin Lee"),
+        authors=(
+            "Sangjun Noh",
+            "Dongwoo Nam",
+            "Kangmin Kim",
+            "Geonhyup Lee",
+            "Yeonguk Yu",
+            "Raeyoung Kang",
+            "Kyoobin Lee",
+        ),
         year=2025,
         arxiv_id="2509.18676",
     )
 
-    def __init__(self, config: FlowDiffusion3DConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+    def __init__(
+        self, config: FlowDiffusion3DConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
+    ):
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -424,10 +501,18 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
         self.model.set_flow_scale_from_stats(dataset_stats)
         # Optimizer steps so far: drives the flow-source schedule (the EMA keeps its own count).
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
-        self.ema = EMA(
-            self.model, power=config.ema_power, inv_gamma=config.ema_inv_gamma, min_decay=config.ema_min_decay,
-            max_decay=config.ema_max_decay, update_after_step=config.ema_update_after_step,
-        ) if config.use_ema else None
+        self.ema = (
+            EMA(
+                self.model,
+                power=config.ema_power,
+                inv_gamma=config.ema_inv_gamma,
+                min_decay=config.ema_min_decay,
+                max_decay=config.ema_max_decay,
+                update_after_step=config.ema_update_after_step,
+            )
+            if config.use_ema
+            else None
+        )
         if dataset_meta is not None:
             check_query_points_match_recording(config, dataset_meta)
         self.last_flow: dict[str, Tensor] | None = None
@@ -460,7 +545,8 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
             if key not in batch:
                 hint = (
                     " (built from depth by the preprocessor: run the batch through the policy preprocessor)"
-                    if key == OBS_POINT_CLOUD and cfg.point_cloud_cameras else ""
+                    if key == OBS_POINT_CLOUD and cfg.point_cloud_cameras
+                    else ""
                 )
                 raise KeyError(f"3dfdp input {key!r} missing{hint}; batch keys: {sorted(batch)}")
         cloud = batch[OBS_POINT_CLOUD]
@@ -472,7 +558,9 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
                 f"(xyz metres{' + rgb' if cfg.use_point_cloud_rgb else ''}), got shape {tuple(cloud.shape)}"
             )
         if with_time and cloud.shape[1] != cfg.n_obs_steps:
-            raise ValueError(f"{OBS_POINT_CLOUD!r}: expected n_obs_steps={cfg.n_obs_steps} frames, got {cloud.shape[1]}")
+            raise ValueError(
+                f"{OBS_POINT_CLOUD!r}: expected n_obs_steps={cfg.n_obs_steps} frames, got {cloud.shape[1]}"
+            )
         if cfg.use_flow and cloud.shape[-2] < cfg.num_query_points:
             raise ValueError(
                 f"{OBS_POINT_CLOUD!r} has {cloud.shape[-2]} points, fewer than num_query_points={cfg.num_query_points}"
@@ -495,22 +583,36 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
             return 1.0
         step = int(self.num_updates)
         span = c.flow_schedule_end_step - c.flow_schedule_start_step
-        ramp = float(step >= c.flow_schedule_end_step) if span == 0 else (step - c.flow_schedule_start_step) / span
+        ramp = (
+            float(step >= c.flow_schedule_end_step)
+            if span == 0
+            else (step - c.flow_schedule_start_step) / span
+        )
         return c.flow_schedule_max_prob * min(max(ramp, 0.0), 1.0)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if OBS_POINT_CLOUD in batch and batch[OBS_POINT_CLOUD].dim() == 3 and self.config.n_obs_steps == 1:
             batch = self._time_batch(batch)
         self._check_inputs(batch, with_time=True)
-        prob = self.predicted_flow_probability() if self.training else (0.0 if self.config.action_flow_source == "ground_truth" else 1.0)
+        prob = (
+            self.predicted_flow_probability()
+            if self.training
+            else (0.0 if self.config.action_flow_source == "ground_truth" else 1.0)
+        )
         loss, info = self.model.compute_loss(batch, predicted_flow_prob=prob)
         info["predicted_flow_prob"] = prob
         return loss, info
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             flow_noise: Tensor | None = None, generator: torch.Generator | None = None,
-                             query_points: Tensor | None = None, **kwargs) -> Tensor:
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        flow_noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        query_points: Tensor | None = None,
+        **kwargs,
+    ) -> Tensor:
         """(B, n_action_steps, action_dim) normalized actions from the current step on.
 
         Uses the filled observation queues when ``select_action`` populated them, else the batch
@@ -522,8 +624,9 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
         else:
             batch = self._time_batch({k: batch[k] for k in (OBS_STATE, OBS_POINT_CLOUD) if k in batch})
         self._check_inputs(batch, with_time=True)
-        actions, flow = self.inference_model.generate(batch, noise=noise, flow_noise=flow_noise, generator=generator,
-                                                      query_points=query_points)
+        actions, flow = self.inference_model.generate(
+            batch, noise=noise, flow_noise=flow_noise, generator=generator, query_points=query_points
+        )
         self.last_flow = None if flow is None else {**flow, "point_cloud": batch[OBS_POINT_CLOUD][:, -1]}
         if flow is not None and self.config.flow_viz_dir:
             self._log_flow_viz()
@@ -531,9 +634,14 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
         return actions[:, start : start + self.config.n_action_steps]
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                      flow_noise: Tensor | None = None, generator: torch.Generator | None = None,
-                      **kwargs) -> Tensor:
+    def select_action(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        flow_noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> Tensor:
         """One action (B, action_dim); a new chunk is generated every ``n_action_steps`` calls."""
         batch = {k: v for k, v in batch.items() if k != ACTION}
         self._check_inputs(batch, with_time=False)
@@ -543,11 +651,14 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
             queries = None
             if tracking and self._tracked_queries is not None:
                 queries = snap_to_cloud(self._tracked_queries, self._queues[OBS_POINT_CLOUD][-1][..., :3])
-            actions = self.predict_action_chunk(batch, noise=noise, flow_noise=flow_noise, generator=generator,
-                                                query_points=queries)
+            actions = self.predict_action_chunk(
+                batch, noise=noise, flow_noise=flow_noise, generator=generator, query_points=queries
+            )
             if tracking:
                 self._tracked_queries = advance_queries(
-                    self.last_flow["query_points"], self.last_flow["displacements"], self.config.n_action_steps
+                    self.last_flow["query_points"],
+                    self.last_flow["displacements"],
+                    self.config.n_action_steps,
                 )
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
@@ -559,5 +670,8 @@ class FlowDiffusion3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy
         render = flow_renderer()  # the drawing is a viewer's (tools/flow_viz.py), installed from above
         out_dir = Path(self.config.flow_viz_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        render(self.last_flow, out_dir / f"flow_{self._flow_viz_count:05d}.png",
-               f"3dfdp predicted flow, chunk {self._flow_viz_count}")
+        render(
+            self.last_flow,
+            out_dir / f"flow_{self._flow_viz_count:05d}.png",
+            f"3dfdp predicted flow, chunk {self._flow_viz_count}",
+        )

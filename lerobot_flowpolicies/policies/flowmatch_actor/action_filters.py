@@ -86,4 +86,3 @@ class ChunkEnsembler:
         arms = self._arms(x).clone()
         arms[..., QUAT] = arms[..., QUAT] / arms[..., QUAT].norm(dim=-1, keepdim=True).clamp_min(1e-8)
         return arms.reshape(x.shape)
-

@@ -163,7 +163,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
     delta_margin_fraction: float = 0.05
     relative_positions: bool = False  # ee_* modes: denoise positions relative to the current end-effector
     relative_position_mode: str = "offsets"  # "offsets" (p_t - p_now, ours) or "deltas" (the authors' cumsum)
-    relative_position_range: float = 0.15  # offsets: metres mapped to +-1 (ALOHA's 16-step chunks move <= 0.12 m)
+    relative_position_range: float = (
+        0.15  # offsets: metres mapped to +-1 (ALOHA's 16-step chunks move <= 0.12 m)
+    )
     # deltas: metres per step mapped to +-1. The scripted TransferCube steps move <= ~8 mm; the first delta
     # also holds the gap between the executed pose and the next target (tracking lag, a DART offset).
     relative_delta_range: float = 0.03
@@ -239,7 +241,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps (nhist) must be >= 1, got {self.n_obs_steps}")
         if not 1 <= self.n_action_steps <= self.horizon:
-            raise ValueError(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
+            raise ValueError(
+                f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}"
+            )
         if self.embedding_dim % self.num_attn_heads:
             raise ValueError(
                 f"embedding_dim={self.embedding_dim} must be divisible by num_attn_heads={self.num_attn_heads}"
@@ -256,8 +260,12 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         if self.use_language and self.num_vis_instr_attn_layers < 0:
             raise ValueError(f"num_vis_instr_attn_layers must be >= 0, got {self.num_vis_instr_attn_layers}")
         if self.depth_unit not in keys.DEPTH_UNIT_SCALE:
-            raise ValueError(f"depth_unit must be one of {sorted(keys.DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}")
-        if self.gripper_range is not None and (len(self.gripper_range) != 2 or self.gripper_range[0] >= self.gripper_range[1]):
+            raise ValueError(
+                f"depth_unit must be one of {sorted(keys.DEPTH_UNIT_SCALE)}, got {self.depth_unit!r}"
+            )
+        if self.gripper_range is not None and (
+            len(self.gripper_range) != 2 or self.gripper_range[0] >= self.gripper_range[1]
+        ):
             raise ValueError(f"gripper_range must be [low, high] with low < high, got {self.gripper_range}")
         for name in ("dropout", "attention_dropout"):
             value = getattr(self, name)
@@ -270,11 +278,17 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         if not 0 <= self.augment_prob <= 1:
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
         if self.rotary_max_frequency <= 0:
-            raise ValueError(f"rotary_max_frequency must be > 0 radians per metre, got {self.rotary_max_frequency}")
+            raise ValueError(
+                f"rotary_max_frequency must be > 0 radians per metre, got {self.rotary_max_frequency}"
+            )
         if self.relative_position_range <= 0:
-            raise ValueError(f"relative_position_range must be > 0 metres, got {self.relative_position_range}")
+            raise ValueError(
+                f"relative_position_range must be > 0 metres, got {self.relative_position_range}"
+            )
         if self.relative_delta_range <= 0:
-            raise ValueError(f"relative_delta_range must be > 0 metres per step, got {self.relative_delta_range}")
+            raise ValueError(
+                f"relative_delta_range must be > 0 metres per step, got {self.relative_delta_range}"
+            )
         if self.relative_position_mode not in RELATIVE_POSITION_MODES:
             raise ValueError(
                 f"relative_position_mode must be one of {RELATIVE_POSITION_MODES}, got {self.relative_position_mode!r}"
@@ -322,7 +336,7 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         names = []
         for key in self.input_features:
             if key.startswith(prefix) and not key.endswith("_depth"):
-                cam = key[len(prefix):]
+                cam = key[len(prefix) :]
                 if keys.depth_key(cam) in self.input_features:
                     names.append(cam)
         return names
@@ -336,7 +350,9 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
         """The action layout, inferred from sizes when ``action_mode="auto"``; rejects joint-space actions."""
         action = self.output_features.get(keys.ACTION)
         if action is None:
-            raise FlowMatchActorInputError(f"3dfa needs an {keys.ACTION!r} output feature; found {sorted(self.output_features)}")
+            raise FlowMatchActorInputError(
+                f"3dfa needs an {keys.ACTION!r} output feature; found {sorted(self.output_features)}"
+            )
         action_dim, arms = action.shape[-1], self.num_arms
         fits = {
             "delta_xyz": arms == 1 and action_dim == 4,
@@ -407,7 +423,6 @@ class FlowMatchActor3DConfig(SharedPolicyPresets, PreTrainedConfig):
                     f"here are 4-D delta_xyz: leave {option} null"
                 )
         self.input_features = {k: v for k, v in feats.items() if k in keep}
-
 
 
 def _expected(mode: str, arms: int) -> str:

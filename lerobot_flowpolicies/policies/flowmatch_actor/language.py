@@ -63,13 +63,17 @@ def batch_instructions(batch: dict, batch_size: int) -> list[str]:
 class InstructionEncoder(nn.Module):
     """Instructions -> token features (B, L, dim) and their padding mask (B, L)."""
 
-    def __init__(self, dim: int, num_heads: int, vocab_size: int, max_tokens: int, num_layers: int, dropout: float):
+    def __init__(
+        self, dim: int, num_heads: int, vocab_size: int, max_tokens: int, num_layers: int, dropout: float
+    ):
         super().__init__()
         self.vocab_size, self.max_tokens = vocab_size, max_tokens
         self.token = nn.Embedding(vocab_size, dim, padding_idx=0)
         self.position = nn.Embedding(max_tokens, dim)
         layer = nn.TransformerEncoderLayer(dim, num_heads, 4 * dim, dropout, batch_first=True)
-        self.encoder = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False) if num_layers else None
+        self.encoder = (
+            nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False) if num_layers else None
+        )
 
     def forward(self, texts: list[str]) -> tuple[Tensor, Tensor]:
         ids, pad = tokenize_instructions(texts, self.vocab_size, self.max_tokens)
@@ -86,8 +90,10 @@ class LanguageAttention(nn.Module):
 
     def __init__(self, num_layers: int, dim: int, num_heads: int, dropout: float):
         super().__init__()
-        self.attn = nn.ModuleList(nn.MultiheadAttention(dim, num_heads, dropout=dropout, batch_first=True)
-                                  for _ in range(num_layers))
+        self.attn = nn.ModuleList(
+            nn.MultiheadAttention(dim, num_heads, dropout=dropout, batch_first=True)
+            for _ in range(num_layers)
+        )
         self.norm1 = nn.ModuleList(nn.LayerNorm(dim) for _ in range(num_layers))
         self.ff = nn.ModuleList(
             nn.Sequential(nn.Linear(dim, 4 * dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))

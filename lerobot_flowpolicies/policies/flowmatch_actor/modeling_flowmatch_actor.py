@@ -17,33 +17,32 @@ from collections import deque
 
 import torch
 import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
-from lerobot.policies.pretrained import PreTrainedPolicy
-
 from lerobot_flowpolicies.integration import keys
-from lerobot_flowpolicies.spatial import geometry
-from lerobot_flowpolicies.spatial.calibration import parse_calibration
+from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.nn.ema import EMA, EMAInference
 from lerobot_flowpolicies.nn.image_backbones import ImageFeaturePyramid
-from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
 from lerobot_flowpolicies.nn.rotary3d import RotaryPositionEncoding3D, RotaryTransformer
-from lerobot_flowpolicies.spatial.rotations import (
-    orthonormalize_rotation_6d,
-    quaternion_to_6d,
-    rotation_6d_to_quaternion,
-)
 from lerobot_flowpolicies.policies.flowmatch_actor.action_filters import ChunkEnsembler, smooth_positions
-from lerobot_flowpolicies.policies.flowmatch_actor.language import (
-    InstructionEncoder,
-    LanguageAttention,
-    batch_instructions,
-)
 from lerobot_flowpolicies.policies.flowmatch_actor.configuration_flowmatch_actor import (
     ACTION_PER_ARM,
     EE_POSE_PER_ARM,
     FlowMatchActor3DConfig,
     FlowMatchActorInputError,
+)
+from lerobot_flowpolicies.policies.flowmatch_actor.language import (
+    InstructionEncoder,
+    LanguageAttention,
+    batch_instructions,
+)
+from lerobot_flowpolicies.spatial import geometry
+from lerobot_flowpolicies.spatial.calibration import parse_calibration
+from lerobot_flowpolicies.spatial.rotations import (
+    orthonormalize_rotation_6d,
+    quaternion_to_6d,
+    rotation_6d_to_quaternion,
 )
 
 ACTION_IS_PAD = "action_is_pad"
@@ -55,7 +54,9 @@ ACTION_IS_PAD = "action_is_pad"
 def sinusoidal_embedding(x: Tensor, dim: int) -> Tensor:
     """(N,) -> (N, dim) sin/cos features with geometric frequencies 1 ... 1e-4 (as the authors)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=x.device, dtype=torch.float32) / max(half - 1, 1))
+    freqs = torch.exp(
+        -math.log(10000.0) * torch.arange(half, device=x.device, dtype=torch.float32) / max(half - 1, 1)
+    )
     angle = x.float()[:, None] * freqs[None]
     return torch.cat([angle.sin(), angle.cos()], dim=-1)
 
@@ -156,36 +157,60 @@ class FlowMatchActor3DModel(nn.Module):
         self.dim = c
 
         self.backbone = ImageFeaturePyramid(
-            config.backbone, c, config.feature_stride, config.pretrained_backbone_weights,
-            config.backbone_num_stages, config.freeze_backbone, config.use_group_norm,
+            config.backbone,
+            c,
+            config.feature_stride,
+            config.pretrained_backbone_weights,
+            config.backbone_num_stages,
+            config.freeze_backbone,
+            config.use_group_norm,
         )
         self.rotary = RotaryPositionEncoding3D(c, heads, config.rotary_base, config.rotary_max_frequency)
 
         n_prop = config.n_obs_steps * self.num_arms
         self.proprio_queries = nn.Embedding(n_prop, c)
         self.proprio_pose = nn.Linear(7, c) if config.proprio_use_pose else None
-        self.proprio_attn = RotaryTransformer(config.num_proprio_attn_layers, c, heads, c, use_adaln=False, **dropouts)
+        self.proprio_attn = RotaryTransformer(
+            config.num_proprio_attn_layers, c, heads, c, use_adaln=False, **dropouts
+        )
         self.proprio_mlp = nn.Sequential(nn.Linear(c * n_prop, c), nn.ReLU(), nn.Linear(c, c))
         self.time_mlp = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, c))
 
         self.traj_encoder = nn.Linear(self.traj_dim, c)
         self.arm_embed = nn.Embedding(self.num_arms, c) if self.num_arms > 1 else None
-        self.cross_attn = RotaryTransformer(config.num_cross_attn_layers, c, heads, c, **dropouts, use_adaln=True)
-        self.self_attn = RotaryTransformer(config.num_self_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
-        self.position_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
+        self.cross_attn = RotaryTransformer(
+            config.num_cross_attn_layers, c, heads, c, **dropouts, use_adaln=True
+        )
+        self.self_attn = RotaryTransformer(
+            config.num_self_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True
+        )
+        self.position_attn = RotaryTransformer(
+            config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True
+        )
         self.position_proj = nn.Linear(c, c)
         self.position_head = _mlp(c, 3)
         self.gripper_head = _mlp(c, 1)
         if self.use_rotation:
-            self.rotation_attn = RotaryTransformer(config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True)
+            self.rotation_attn = RotaryTransformer(
+                config.num_head_attn_layers, c, heads, c, **dropouts, use_adaln=True, is_self=True
+            )
             self.rotation_proj = nn.Linear(c, c)
             self.rotation_head = _mlp(c, 6)
 
-        if config.use_language:  # the authors' two instruction paths, from-scratch text features (language.py)
-            self.instruction_encoder = InstructionEncoder(c, heads, config.text_vocab_size,
-                                                          config.max_instruction_tokens, config.num_text_layers,
-                                                          config.dropout)
-            self.scene_language_attn = LanguageAttention(config.num_vis_instr_attn_layers, c, heads, config.dropout)
+        if (
+            config.use_language
+        ):  # the authors' two instruction paths, from-scratch text features (language.py)
+            self.instruction_encoder = InstructionEncoder(
+                c,
+                heads,
+                config.text_vocab_size,
+                config.max_instruction_tokens,
+                config.num_text_layers,
+                config.dropout,
+            )
+            self.scene_language_attn = LanguageAttention(
+                config.num_vis_instr_attn_layers, c, heads, config.dropout
+            )
             self.traj_language_attn = LanguageAttention(1, c, heads, config.dropout)
 
         # Position normaliser (the authors' "workspace normalizer"): set from dataset stats, saved with weights.
@@ -231,7 +256,9 @@ class FlowMatchActor3DModel(nn.Module):
             margin = self.config.delta_margin_fraction * (hi - lo).clamp_min(1e-3)
         elif self.config.relative_positions:  # offsets / per-step deltas from the end-effector: a fixed box
             offsets = self.config.relative_position_mode == "offsets"
-            hi = torch.full((3,), self.config.relative_position_range if offsets else self.config.relative_delta_range)
+            hi = torch.full(
+                (3,), self.config.relative_position_range if offsets else self.config.relative_delta_range
+            )
             lo, margin = -hi, torch.zeros(3)
         else:
             per = lo.numel() // self.num_arms
@@ -322,7 +349,9 @@ class FlowMatchActor3DModel(nn.Module):
         """3D point (metres) each trajectory token stands for: (B, T, arms, 3)."""
         pos = self.unnormalize_pos(traj[..., :3])
         if self.mode == "delta_xyz":
-            return integrate_delta_positions(ee_now[:, 0], pos[:, :, 0], self.config.delta_action_scale)[:, :, None]
+            return integrate_delta_positions(ee_now[:, 0], pos[:, :, 0], self.config.delta_action_scale)[
+                :, :, None
+            ]
         return self.decode_positions(pos, ee_now)
 
     # -- observation encoding ---------------------------------------------------------------------
@@ -346,7 +375,10 @@ class FlowMatchActor3DModel(nn.Module):
         rgbs, depths, ks, exts = [], [], [], []
         for cam in self.cameras:
             rgb_k, depth_k = keys.rgb_key(cam), keys.depth_key(cam)
-            for key, what in ((rgb_k, "RGB (B, 3, H, W) in [0, 1]"), (depth_k, "depth (B, 1, H, W) in metres")):
+            for key, what in (
+                (rgb_k, "RGB (B, 3, H, W) in [0, 1]"),
+                (depth_k, "depth (B, 1, H, W) in metres"),
+            ):
                 if key not in batch:
                     raise FlowMatchActorInputError(
                         f"camera {cam!r}: missing {key!r} ({what}); batch keys: {sorted(batch)}"
@@ -356,12 +388,20 @@ class FlowMatchActor3DModel(nn.Module):
             if rgb.dim() != 4 or rgb.shape[1] != 3:
                 raise FlowMatchActorInputError(f"{rgb_k}: expected (B, 3, H, W), got {tuple(rgb.shape)}")
             if depth.dim() != 4 or depth.shape[1] != 1:
-                raise FlowMatchActorInputError(f"{depth_k}: expected (B, 1, H, W) metres, got {tuple(depth.shape)}")
+                raise FlowMatchActorInputError(
+                    f"{depth_k}: expected (B, 1, H, W) metres, got {tuple(depth.shape)}"
+                )
             k, e = self._calibration(batch, cam, rgb.shape[0], rgb.device)
             if self.training and self.config.augment_zoom_range is not None:
                 rgb, depth, k = self.random_zoom(rgb, depth, k)
             if self.config.resize_shape:
-                rgb = F.interpolate(rgb, size=tuple(self.config.resize_shape), mode="bilinear", antialias=True, align_corners=False)
+                rgb = F.interpolate(
+                    rgb,
+                    size=tuple(self.config.resize_shape),
+                    mode="bilinear",
+                    antialias=True,
+                    align_corners=False,
+                )
             rgbs.append(rgb)
             depths.append(depth)
             ks.append(k)
@@ -381,7 +421,9 @@ class FlowMatchActor3DModel(nn.Module):
             valids.append(ok)
         tokens, points, valid = torch.cat(tokens, 1), torch.cat(points, 1), torch.cat(valids, 1)
         if self.config.scene_bounds_min is not None:
-            valid = valid & geometry.crop_mask(points, self.config.scene_bounds_min, self.config.scene_bounds_max)
+            valid = valid & geometry.crop_mask(
+                points, self.config.scene_bounds_min, self.config.scene_bounds_max
+            )
         if not bool(valid.any(dim=1).all()):
             empty = torch.nonzero(~valid.any(dim=1)).flatten().tolist()
             depth_keys = [keys.depth_key(cam) for cam in self.cameras]
@@ -397,7 +439,9 @@ class FlowMatchActor3DModel(nn.Module):
         b = rgb.shape[0]
         low, high = self.config.augment_zoom_range
         scale = torch.empty(b, device=rgb.device).uniform_(low, high)
-        scale = torch.where(torch.rand(b, device=rgb.device) < self.config.augment_prob, scale, torch.ones_like(scale))
+        scale = torch.where(
+            torch.rand(b, device=rgb.device) < self.config.augment_prob, scale, torch.ones_like(scale)
+        )
         return geometry.zoom_rgbd(rgb, depth, k.expand(b, 3, 3), scale)
 
     def sample_scene(self, tokens: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -469,12 +513,22 @@ class FlowMatchActor3DModel(nn.Module):
             feats = self.traj_language_attn(feats, *obs["language"])
         cond = self.time_mlp(sinusoidal_embedding(time_value, self.dim)) + obs["proprio"]
         code = self.rotary(xyz)
-        feats = self.cross_attn(feats, self.rotary, code, obs["tokens"], obs["code"], obs["pad"], cond,
-                                context_kv=obs.get("scene_kv"))
+        feats = self.cross_attn(
+            feats,
+            self.rotary,
+            code,
+            obs["tokens"],
+            obs["code"],
+            obs["pad"],
+            cond,
+            context_kv=obs.get("scene_kv"),
+        )
         n_traj = feats.shape[1]
         seq = torch.cat([feats, obs["sampled_tokens"]], dim=1)
         seq_code = tuple(torch.cat([a, s], dim=1) for a, s in zip(code, obs["sampled_code"], strict=True))
-        pad = torch.cat([torch.zeros(b, n_traj, dtype=torch.bool, device=traj.device), obs["sampled_pad"]], dim=1)
+        pad = torch.cat(
+            [torch.zeros(b, n_traj, dtype=torch.bool, device=traj.device), obs["sampled_pad"]], dim=1
+        )
         seq = self.self_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond)
         pos_feats = self.position_proj(
             self.position_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond, num_outputs=n_traj)
@@ -482,7 +536,9 @@ class FlowMatchActor3DModel(nn.Module):
         out = [self.position_head(pos_feats)]
         if self.use_rotation:
             rot_feats = self.rotation_proj(
-                self.rotation_attn(seq, self.rotary, seq_code, padding_mask=pad, cond=cond, num_outputs=n_traj)
+                self.rotation_attn(
+                    seq, self.rotary, seq_code, padding_mask=pad, cond=cond, num_outputs=n_traj
+                )
             )
             out.append(self.rotation_head(rot_feats))
         pred = torch.cat(out, dim=-1).view(b, t_len, arms, self.traj_dim)
@@ -524,7 +580,9 @@ class FlowMatchActor3DModel(nn.Module):
             return ((p - q).abs() * weight).sum() / (denom * p.shape[-1])
 
         pos_loss = masked_l1(pred[..., :3], target[..., :3])
-        grip_loss = (F.binary_cross_entropy_with_logits(grip_logit, grip_target, reduction="none") * weight).sum() / denom
+        grip_loss = (
+            F.binary_cross_entropy_with_logits(grip_logit, grip_target, reduction="none") * weight
+        ).sum() / denom
         loss = self.config.position_loss_weight * pos_loss + self.config.gripper_loss_weight * grip_loss
         info = {"pos_l1": pos_loss.item(), "gripper_bce": grip_loss.item()}
         if self.use_rotation:
@@ -543,7 +601,11 @@ class FlowMatchActor3DModel(nn.Module):
             obs["scene_kv"] = self.cross_attn.precompute_context(obs["tokens"], self.rotary, obs["code"])
         b = obs["tokens"].shape[0]
         shape = (b, self.config.horizon, self.num_arms, self.traj_dim)
-        z = torch.randn(shape, device=obs["tokens"].device) if noise is None else noise.to(obs["tokens"].device).view(shape)
+        z = (
+            torch.randn(shape, device=obs["tokens"].device)
+            if noise is None
+            else noise.to(obs["tokens"].device).view(shape)
+        )
         n = self.config.resolved_num_inference_steps
         grip = None
         if self.config.noise_model == "rectified_flow":
@@ -573,8 +635,14 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
     name = "3dfa"
     paper = PaperInfo(
         title="3D FlowMatch Actor: Unified 3D Policy for Single- and Dual-Arm Manipulation",
-        authors=("Nikolaos Gkanatsios", "Jiahe Xu", "Matthew Bronars", "Arsalan Mousavian", "Tsung-Wei Ke",
-                 "Katerina Fragkiadaki"),
+        authors=(
+            "Nikolaos Gkanatsios",
+            "Jiahe Xu",
+            "Matthew Bronars",
+            "Arsalan Mousavian",
+            "Tsung-Wei Ke",
+            "Katerina Fragkiadaki",
+        ),
         year=2025,
         arxiv_id="2508.11002",
     )
@@ -587,7 +655,11 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
         if dataset_stats is not None and keys.ACTION in dataset_stats:
             self.model.set_normalizer_from_stats(dataset_stats)
         # Built after the normaliser so the average starts with it; updates copy buffers anyway.
-        self.ema = EMA(self.model, power=config.ema_power, max_decay=config.ema_max_decay) if config.use_ema else None
+        self.ema = (
+            EMA(self.model, power=config.ema_power, max_decay=config.ema_max_decay)
+            if config.use_ema
+            else None
+        )
         self.reset()
 
     def get_optim_params(self):
@@ -599,8 +671,11 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
         self._last_action: Tensor | None = None
         self._ensembler = None
         if self.config.temporal_ensemble_coeff is not None:
-            self._ensembler = ChunkEnsembler(self.config.temporal_ensemble_coeff, ACTION_PER_ARM[self.model.mode],
-                                             quaternions=self.model.mode == "ee_quat")
+            self._ensembler = ChunkEnsembler(
+                self.config.temporal_ensemble_coeff,
+                ACTION_PER_ARM[self.model.mode],
+                quaternions=self.model.mode == "ee_quat",
+            )
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         return self.model.compute_loss(batch)
@@ -630,7 +705,8 @@ class FlowMatchActor3DPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolic
             self._action_queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
         action = self._action_queue.popleft()
         if self.config.action_smoothing is not None:
-            action = smooth_positions(action, self._last_action, self.config.action_smoothing,
-                                      ACTION_PER_ARM[self.model.mode])
+            action = smooth_positions(
+                action, self._last_action, self.config.action_smoothing, ACTION_PER_ARM[self.model.mode]
+            )
             self._last_action = action
         return action

@@ -196,7 +196,9 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     do_mask_loss_for_padding: bool = False
-    diffusion_loss_weighting: str = "none"  # gamma_t: "none", "elbo" (our reading of the paper's) or "min_snr"
+    diffusion_loss_weighting: str = (
+        "none"  # gamma_t: "none", "elbo" (our reading of the paper's) or "min_snr"
+    )
     min_snr_gamma: float = 5.0
 
     # EMA and training presets: use_ema, ema_power, ema_max_decay and the optimizer / LR-schedule fields are
@@ -210,11 +212,17 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
         if self.layering_n < 1:
             raise ValueError(f"layering_n (N, giving N+1 layers) must be >= 1, got {self.layering_n}")
         if self.depth_range_stat not in ("min_max", "q01_q99"):
-            raise ValueError(f"depth_range_stat must be 'min_max' or 'q01_q99', got {self.depth_range_stat!r}")
+            raise ValueError(
+                f"depth_range_stat must be 'min_max' or 'q01_q99', got {self.depth_range_stat!r}"
+            )
         if (self.depth_min is None) != (self.depth_max is None):
-            raise ValueError("set both depth_min and depth_max (metres), or neither to take them from dataset stats")
+            raise ValueError(
+                "set both depth_min and depth_max (metres), or neither to take them from dataset stats"
+            )
         if self.depth_min is not None and not self.depth_max > self.depth_min >= 0:
-            raise ValueError(f"need 0 <= depth_min < depth_max (metres), got {self.depth_min}, {self.depth_max}")
+            raise ValueError(
+                f"need 0 <= depth_min < depth_max (metres), got {self.depth_min}, {self.depth_max}"
+            )
         self.scales = tuple(tuple(int(v) for v in s) for s in self.scales)
         if not self.scales or any(len(s) != 2 or min(s) < 1 for s in self.scales):
             raise ValueError(f"scales must be a non-empty list of (h, w) pairs >= 1, got {self.scales}")
@@ -234,10 +242,14 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
         if not self.min_snr_gamma > 0:
             raise ValueError(f"min_snr_gamma must be > 0, got {self.min_snr_gamma}")
         if self.noise_scheduler_type not in ("DDPM", "DDIM", "DPMSolver"):
-            raise ValueError(f"noise_scheduler_type must be DDPM, DDIM or DPMSolver, got {self.noise_scheduler_type!r}")
+            raise ValueError(
+                f"noise_scheduler_type must be DDPM, DDIM or DPMSolver, got {self.noise_scheduler_type!r}"
+            )
         factor = 2 ** (len(self.down_dims) - 1)
         if self.horizon % factor:
-            raise ValueError(f"horizon {self.horizon} must be divisible by 2 ** (len(down_dims) - 1) = {factor}")
+            raise ValueError(
+                f"horizon {self.horizon} must be divisible by 2 ** (len(down_dims) - 1) = {factor}"
+            )
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"n_action_steps {self.n_action_steps} must be <= horizon - n_obs_steps + 1 = "
@@ -261,7 +273,7 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
         """The configured camera, else the single input camera that has a `<cam>_depth` partner."""
         if self.camera is not None:
             return self.camera
-        names = {k[len(RGB_PREFIX):] for k in self.input_features if k.startswith(RGB_PREFIX)}
+        names = {k[len(RGB_PREFIX) :] for k in self.input_features if k.startswith(RGB_PREFIX)}
         candidates = sorted(n for n in names if not n.endswith(DEPTH_SUFFIX) and n + DEPTH_SUFFIX in names)
         if len(candidates) != 1:
             raise ValueError(
@@ -295,7 +307,9 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
         if len(rgb_shape) != 3 or rgb_shape[0] != 3:
             raise ValueError(f"{rgb!r} must be (3, H, W) RGB, got shape {rgb_shape}")
         if len(d_shape) != 3 or d_shape[0] != 1 or d_shape[1:] != rgb_shape[1:]:
-            raise ValueError(f"{depth!r} must be (1, H, W) with the RGB's H, W {rgb_shape[1:]}, got shape {d_shape}")
+            raise ValueError(
+                f"{depth!r} must be (1, H, W) with the RGB's H, W {rgb_shape[1:]}, got shape {d_shape}"
+            )
         self.input_features = {
             rgb: self.input_features[rgb],
             depth: PolicyFeature(type=FeatureType.VISUAL, shape=d_shape),
@@ -307,4 +321,3 @@ class H3DPConfig(SharedPolicyPresets, PreTrainedConfig):
     @property
     def action_delta_indices(self) -> list:
         return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
-

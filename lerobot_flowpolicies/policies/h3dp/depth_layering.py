@@ -37,8 +37,16 @@ def layer_masks(depth: Tensor, n: int, d_min: float, d_max: float, eps: float = 
     return ((idx == layers) & (depth > 0)).to(depth.dtype)
 
 
-def layered_input(rgb: Tensor, depth: Tensor, n: int, d_min: float, d_max: float, eps: float = 1e-6,
-                  use_layering: bool = True, mask_channel: bool = True) -> Tensor:
+def layered_input(
+    rgb: Tensor,
+    depth: Tensor,
+    n: int,
+    d_min: float,
+    d_max: float,
+    eps: float = 1e-6,
+    use_layering: bool = True,
+    mask_channel: bool = True,
+) -> Tensor:
     """RGB (B, 3, H, W) in [0, 1] + metric depth (B, 1, H, W) -> (B, L, C_in, H, W).
 
     Each layer holds the RGB and the range-normalised depth of its own pixels, zero elsewhere, plus
@@ -47,10 +55,8 @@ def layered_input(rgb: Tensor, depth: Tensor, n: int, d_min: float, d_max: float
     except for depth holes.
     """
     depth_norm = ((depth - d_min) / (d_max - d_min + eps)).clamp(0.0, 1.0)
-    if use_layering:
-        masks = layer_masks(depth, n, d_min, d_max, eps)  # (B, L, H, W)
-    else:
-        masks = (depth > 0).to(depth.dtype)  # (B, 1, H, W)
+    # (B, L, H, W) layer masks, or (B, 1, H, W) for the unlayered ablation
+    masks = layer_masks(depth, n, d_min, d_max, eps) if use_layering else (depth > 0).to(depth.dtype)
     m = masks.unsqueeze(2)  # (B, L, 1, H, W)
     chans = [rgb.unsqueeze(1) * m, depth_norm.unsqueeze(1) * m]
     if mask_channel:

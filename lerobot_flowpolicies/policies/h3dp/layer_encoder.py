@@ -42,8 +42,15 @@ class ResBlock(nn.Module):
 class VQGANStyleEncoder(nn.Module):
     """(B, C_in, H, W) -> (B, C, h, w), (h, w) = ``out_size``."""
 
-    def __init__(self, in_channels: int, out_channels: int, channels: tuple[int, ...] = (16, 32, 64, 64),
-                 num_res_blocks: int = 1, norm_groups: int = 8, out_size: tuple[int, int] = (7, 7)):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        channels: tuple[int, ...] = (16, 32, 64, 64),
+        num_res_blocks: int = 1,
+        norm_groups: int = 8,
+        out_size: tuple[int, int] = (7, 7),
+    ):
         super().__init__()
         self.out_size = tuple(out_size)
         self.conv_in = nn.Conv2d(in_channels, channels[0], 3, padding=1)
@@ -71,9 +78,13 @@ class LayeredConvEncoder(nn.Module):
     def __init__(self, layers: int, in_channels: int, out_channels: int, **kwargs):
         super().__init__()
         self.layers, self.in_channels = layers, in_channels
-        self.encoders = nn.ModuleList(VQGANStyleEncoder(in_channels, out_channels, **kwargs) for _ in range(layers))
+        self.encoders = nn.ModuleList(
+            VQGANStyleEncoder(in_channels, out_channels, **kwargs) for _ in range(layers)
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 5 or x.shape[1] != self.layers or x.shape[2] != self.in_channels:
-            raise ValueError(f"encoder expects (B, {self.layers}, {self.in_channels}, H, W), got {tuple(x.shape)}")
+            raise ValueError(
+                f"encoder expects (B, {self.layers}, {self.in_channels}, H, W), got {tuple(x.shape)}"
+            )
         return torch.stack([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=1)

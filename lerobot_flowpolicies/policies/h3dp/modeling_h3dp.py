@@ -1,8 +1,8 @@
 """H3DPPolicy: Triply-Hierarchical Diffusion Policy (Lu et al. 2025). See H3DPConfig for every choice.
 
-    RGB-D --(1) depth layering--> L masked layers --(2) per-layer encoder + multi-scale residual VQ-->
-    features f_hat_1..f_hat_K --projection--> K condition vectors (+ proprio MLP)
-    --(3) diffusion over the action chunk: timestep t in interval k is denoised conditioned on scale k.
+RGB-D --(1) depth layering--> L masked layers --(2) per-layer encoder + multi-scale residual VQ-->
+features f_hat_1..f_hat_K --projection--> K condition vectors (+ proprio MLP)
+--(3) diffusion over the action chunk: timestep t in interval k is denoised conditioned on scale k.
 """
 
 import logging
@@ -11,21 +11,23 @@ from collections import deque
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
 
-from lerobot_flowpolicies.nn.ema import EMA, EMAInference
 from lerobot_flowpolicies.integration.keys import DEPTH_UNIT_SCALE
-from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 from lerobot_flowpolicies.integration.pretrained import FlowPolicyPretrained, PaperInfo
+from lerobot_flowpolicies.nn.ema import EMA, EMAInference
+from lerobot_flowpolicies.nn.noise_schedulers import make_noise_scheduler
 from lerobot_flowpolicies.nn.unet1d import ConditionalUnet1d
 from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
 from lerobot_flowpolicies.policies.h3dp.depth_layering import layered_input
 from lerobot_flowpolicies.policies.h3dp.layer_encoder import LayeredConvEncoder
-from lerobot_flowpolicies.policies.h3dp.multiscale_quantizer import MultiScaleResidualQuantizer, QuantizerOutput
+from lerobot_flowpolicies.policies.h3dp.multiscale_quantizer import (
+    MultiScaleResidualQuantizer,
+    QuantizerOutput,
+)
 from lerobot_flowpolicies.policies.h3dp.noise_intervals import scale_for_timestep, timestep_loss_weights
 
 logger = logging.getLogger(__name__)
@@ -41,26 +43,52 @@ class H3DPObservationEncoder(nn.Module):
         scales = config.active_scales
         self.finest = scales[-1]
         self.encoder = LayeredConvEncoder(
-            L, config.encoder_in_channels, C, channels=tuple(config.encoder_channels),
-            num_res_blocks=config.encoder_num_res_blocks, norm_groups=config.encoder_norm_groups, out_size=self.finest,
+            L,
+            config.encoder_in_channels,
+            C,
+            channels=tuple(config.encoder_channels),
+            num_res_blocks=config.encoder_num_res_blocks,
+            norm_groups=config.encoder_norm_groups,
+            out_size=self.finest,
         )
         self.quantizer = MultiScaleResidualQuantizer(
-            L, config.codebook_size, C, scales, phi_kernel_size=config.phi_kernel_size,
-            phi_residual_ratio=config.phi_residual_ratio, init_codebook_from_data=config.init_codebook_from_data,
-            upsample_mode=config.upsample_mode, restart_dead_codes=config.restart_dead_codes,
-            dead_code_decay=config.dead_code_decay, dead_code_threshold=config.dead_code_threshold,
+            L,
+            config.codebook_size,
+            C,
+            scales,
+            phi_kernel_size=config.phi_kernel_size,
+            phi_residual_ratio=config.phi_residual_ratio,
+            init_codebook_from_data=config.init_codebook_from_data,
+            upsample_mode=config.upsample_mode,
+            restart_dead_codes=config.restart_dead_codes,
+            dead_code_decay=config.dead_code_decay,
+            dead_code_threshold=config.dead_code_threshold,
         )
         cp = config.cond_proj_channels
         self.reduce = nn.ModuleList(nn.Conv2d(C, cp, 1) for _ in range(L))
-        self.project = nn.Sequential(nn.Linear(L * cp * self.finest[0] * self.finest[1], config.obs_feature_dim), nn.Mish())
+        self.project = nn.Sequential(
+            nn.Linear(L * cp * self.finest[0] * self.finest[1], config.obs_feature_dim), nn.Mish()
+        )
 
-    def forward(self, rgb: Tensor, depth: Tensor, d_min: float, d_max: float) -> tuple[Tensor, QuantizerOutput]:
+    def forward(
+        self, rgb: Tensor, depth: Tensor, d_min: float, d_max: float
+    ) -> tuple[Tensor, QuantizerOutput]:
         cfg = self.config
         if cfg.resize_shape is not None and tuple(rgb.shape[-2:]) != tuple(cfg.resize_shape):
-            rgb = F.interpolate(rgb, size=cfg.resize_shape, mode="bilinear", align_corners=False, antialias=True)
+            rgb = F.interpolate(
+                rgb, size=cfg.resize_shape, mode="bilinear", align_corners=False, antialias=True
+            )
             depth = F.interpolate(depth, size=cfg.resize_shape, mode="nearest")
-        x = layered_input(rgb, depth, cfg.layering_n, d_min, d_max, cfg.layering_eps,
-                          use_layering=cfg.use_depth_layering, mask_channel=cfg.layer_mask_channel)
+        x = layered_input(
+            rgb,
+            depth,
+            cfg.layering_n,
+            d_min,
+            d_max,
+            cfg.layering_eps,
+            use_layering=cfg.use_depth_layering,
+            mask_channel=cfg.layer_mask_channel,
+        )
         q = self.quantizer(self.encoder(x))
         vecs = []
         for f_k in q.features:  # (N, L, C, h, w)
@@ -79,12 +107,17 @@ class H3DPModel(nn.Module):
         action_dim = config.action_feature.shape[0]
         self.obs_encoder = H3DPObservationEncoder(config)
         self.state_mlp = nn.Sequential(
-            nn.Linear(state_dim * config.n_obs_steps, config.state_feature_dim), nn.Mish(),
+            nn.Linear(state_dim * config.n_obs_steps, config.state_feature_dim),
+            nn.Mish(),
             nn.Linear(config.state_feature_dim, config.state_feature_dim),
         )
         cond_dim = config.n_obs_steps * config.obs_feature_dim + config.state_feature_dim
         self.unet = ConditionalUnet1d(
-            action_dim, cond_dim, tuple(config.down_dims), config.kernel_size, config.n_groups,
+            action_dim,
+            cond_dim,
+            tuple(config.down_dims),
+            config.kernel_size,
+            config.n_groups,
             config.diffusion_step_embed_dim,
         )
 
@@ -104,8 +137,15 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
     name = "h3dp"
     paper = PaperInfo(
         title="H3DP: Triply-Hierarchical Diffusion Policy for Visuomotor Learning",
-        authors=("Yiyang Lu", "Yufeng Tian", "Zhecheng Yuan", "Xianbang Wang", "Pu Hua", "Zhengrong Xue",
-                 "Huazhe Xu"),
+        authors=(
+            "Yiyang Lu",
+            "Yufeng Tian",
+            "Zhecheng Yuan",
+            "Xianbang Wang",
+            "Pu Hua",
+            "Zhengrong Xue",
+            "Huazhe Xu",
+        ),
         year=2025,
         arxiv_id="2505.07819",
     )
@@ -116,17 +156,30 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
         self.config = config
         self._resolve_depth_range(dataset_stats)
         self.model = H3DPModel(config)
-        self.ema = EMA(self.model, power=config.ema_power, max_decay=config.ema_max_decay) if config.use_ema else None
+        self.ema = (
+            EMA(self.model, power=config.ema_power, max_decay=config.ema_max_decay)
+            if config.use_ema
+            else None
+        )
         self.noise_scheduler = make_noise_scheduler(
-            config.noise_scheduler_type, num_train_timesteps=config.num_train_timesteps,
-            beta_schedule=config.beta_schedule, prediction_type=config.prediction_type,
-            clip_sample=config.clip_sample, clip_sample_range=config.clip_sample_range,
+            config.noise_scheduler_type,
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            prediction_type=config.prediction_type,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
         )
         # gamma_t per training timestep; derived from the config, so not saved with the weights
-        self.register_buffer("loss_weights", timestep_loss_weights(
-            self.noise_scheduler.alphas_cumprod, config.diffusion_loss_weighting, config.prediction_type,
-            config.min_snr_gamma,
-        ), persistent=False)
+        self.register_buffer(
+            "loss_weights",
+            timestep_loss_weights(
+                self.noise_scheduler.alphas_cumprod,
+                config.diffusion_loss_weighting,
+                config.prediction_type,
+                config.min_snr_gamma,
+            ),
+            persistent=False,
+        )
         self._queues = None
         self.reset()
 
@@ -157,7 +210,9 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
             logger.warning(
                 "h3dp: the %s stats start at 0 m (holes / background stored as 0 count in LeRobot's stats), so the "
                 "layers span [0, %.3f] m and the workspace may fall into one or two of them; set "
-                "--policy.depth_min/--policy.depth_max to the workspace's depth range for sharper layers", key, hi,
+                "--policy.depth_min/--policy.depth_max to the workspace's depth range for sharper layers",
+                key,
+                hi,
             )
         cfg.depth_min, cfg.depth_max = lo, hi
         logger.info("h3dp depth range from dataset stats (%s): [%.4f, %.4f] m", cfg.depth_range_stat, lo, hi)
@@ -192,7 +247,11 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
         out = []
         for key, unbatched in ((cfg.rgb_key, 3), (cfg.depth_key, 3), (OBS_STATE, 1)):
             if key not in batch:
-                hint = " (depth of camera %r, in metres after DepthToMetresStep)" % cfg.camera if key == cfg.depth_key else ""
+                hint = (
+                    " (depth of camera %r, in metres after DepthToMetresStep)" % cfg.camera
+                    if key == cfg.depth_key
+                    else ""
+                )
                 raise KeyError(f"h3dp batch lacks {key!r}{hint}; batch keys: {sorted(batch)}")
             v = batch[key]
             if v.dim() == unbatched + 1:  # no time dim
@@ -210,7 +269,9 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
                 f"{tuple(rgb.shape)} and {tuple(depth.shape)}"
             )
         if not torch.isfinite(depth).all():
-            raise ValueError(f"{cfg.depth_key}: depth has NaN/inf values (run the preprocessor's DepthToMetresStep)")
+            raise ValueError(
+                f"{cfg.depth_key}: depth has NaN/inf values (run the preprocessor's DepthToMetresStep)"
+            )
         return rgb, depth, state
 
     def _scale_index(self, t: Tensor, training: bool) -> Tensor:
@@ -274,8 +335,9 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
 
     # ---- inference ---------------------------------------------------------------------------
     @torch.no_grad()
-    def generate_actions(self, rgb: Tensor, depth: Tensor, state: Tensor, noise: Tensor | None = None,
-                         scale: int | None = None) -> Tensor:
+    def generate_actions(
+        self, rgb: Tensor, depth: Tensor, state: Tensor, noise: Tensor | None = None, scale: int | None = None
+    ) -> Tensor:
         """Full chunk (B, horizon, A) from stacked observations; interval k uses scale-k conditions.
 
         ``scale`` conditions every step on that one scale instead (analysis: ``action_eval``).
@@ -288,7 +350,11 @@ class H3DPPolicy(EMAInference, FlowPolicyPretrained, PreTrainedPolicy):
         conds, _ = model.conditions(rgb, depth, state)
         b = rgb.shape[0]
         shape = (b, cfg.horizon, cfg.action_feature.shape[0])
-        x = noise.to(conds) if noise is not None else torch.randn(shape, device=conds.device, dtype=conds.dtype)
+        x = (
+            noise.to(conds)
+            if noise is not None
+            else torch.randn(shape, device=conds.device, dtype=conds.dtype)
+        )
         if tuple(x.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
         self.noise_scheduler.set_timesteps(cfg.num_inference_steps)

@@ -49,16 +49,29 @@ class QuantizerOutput:
 
 
 class MultiScaleResidualQuantizer(nn.Module):
-    def __init__(self, layers: int, num_codes: int, dim: int, scales: tuple[tuple[int, int], ...],
-                 phi_kernel_size: int = 3, phi_residual_ratio: float = 0.5, init_codebook_from_data: bool = True,
-                 upsample_mode: str = "bicubic", restart_dead_codes: bool = True, dead_code_decay: float = 0.9,
-                 dead_code_threshold: float = 0.01):
+    def __init__(
+        self,
+        layers: int,
+        num_codes: int,
+        dim: int,
+        scales: tuple[tuple[int, int], ...],
+        phi_kernel_size: int = 3,
+        phi_residual_ratio: float = 0.5,
+        init_codebook_from_data: bool = True,
+        upsample_mode: str = "bicubic",
+        restart_dead_codes: bool = True,
+        dead_code_decay: float = 0.9,
+        dead_code_threshold: float = 0.01,
+    ):
         super().__init__()
         if upsample_mode not in ("bicubic", "bilinear", "nearest"):
             raise ValueError(f"upsample_mode must be bicubic, bilinear or nearest, got {upsample_mode!r}")
         self.upsample_mode = upsample_mode
         self.restart_dead_codes, self.dead_code_decay, self.dead_code_threshold = (
-            restart_dead_codes, dead_code_decay, dead_code_threshold)
+            restart_dead_codes,
+            dead_code_decay,
+            dead_code_threshold,
+        )
         self.layers, self.num_codes, self.dim = layers, num_codes, dim
         self.scales = [tuple(int(v) for v in s) for s in scales]
         areas = [h * w for h, w in self.scales]
@@ -66,7 +79,8 @@ class MultiScaleResidualQuantizer(nn.Module):
             raise ValueError(f"scales must go from coarse to fine, got {self.scales}")
         self.codebook = LayeredCodebook(layers, num_codes, dim)
         self.phi = nn.ModuleList(
-            nn.ModuleList(Phi(dim, phi_kernel_size, phi_residual_ratio) for _ in range(layers)) for _ in self.scales
+            nn.ModuleList(Phi(dim, phi_kernel_size, phi_residual_ratio) for _ in range(layers))
+            for _ in self.scales
         )
         self.init_codebook_from_data = init_codebook_from_data
         # Codes [bounds[k], bounds[k+1]) are filled from scale-k residuals at data init, in proportion to
@@ -89,8 +103,10 @@ class MultiScaleResidualQuantizer(nn.Module):
     def forward(self, f: Tensor) -> QuantizerOutput:
         """f (B, L, C, h, w) with (h, w) = the finest scale."""
         b, L, c, h, w = f.shape
-        if (h, w) != self.scales[-1] or L != self.layers or c != self.dim:
-            raise ValueError(f"quantizer expects (B, {self.layers}, {self.dim}, {self.scales[-1]}), got {tuple(f.shape)}")
+        if (h, w) != self.scales[-1] or self.layers != L or c != self.dim:
+            raise ValueError(
+                f"quantizer expects (B, {self.layers}, {self.dim}, {self.scales[-1]}), got {tuple(f.shape)}"
+            )
         init = self.training and self.init_codebook_from_data and not bool(self.codebook.initialized)
         f_ng = f.detach()
         rest = f_ng.clone()
@@ -99,7 +115,11 @@ class MultiScaleResidualQuantizer(nn.Module):
         loss_cb = f.new_zeros(b)
         loss_commit = f.new_zeros(b)
         for k, (sh, sw) in enumerate(self.scales):
-            r_k = rest if (sh, sw) == (h, w) else F.interpolate(rest.flatten(0, 1), size=(sh, sw), mode="area").view(b, L, c, sh, sw)
+            r_k = (
+                rest
+                if (sh, sw) == (h, w)
+                else F.interpolate(rest.flatten(0, 1), size=(sh, sw), mode="area").view(b, L, c, sh, sw)
+            )
             x = r_k.permute(1, 0, 3, 4, 2).reshape(L, b * sh * sw, c)
             if init:
                 self.codebook.init_from_data(x, self._init_bounds[k], self._init_bounds[k + 1])
@@ -122,6 +142,7 @@ class MultiScaleResidualQuantizer(nn.Module):
         restarted = 0
         if self.training and self.restart_dead_codes:
             # After the losses: the codes this batch used are already in the graph; moved codes act next step.
-            restarted = self.codebook.restart_dead(torch.cat(inputs, dim=1), all_idx, self.dead_code_decay,
-                                                   self.dead_code_threshold)
+            restarted = self.codebook.restart_dead(
+                torch.cat(inputs, dim=1), all_idx, self.dead_code_decay, self.dead_code_threshold
+            )
         return QuantizerOutput(features, loss_cb / n, loss_commit / n, indices, ppl, restarted)

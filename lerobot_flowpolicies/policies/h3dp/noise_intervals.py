@@ -22,13 +22,18 @@ from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import LOSS_WEIGHTING
 def scale_for_timestep(t: Tensor | int, num_train_timesteps: int, num_scales: int) -> Tensor:
     t = torch.as_tensor(t)
     if ((t < 0) | (t >= num_train_timesteps)).any():
-        raise ValueError(f"timesteps must be in [0, {num_train_timesteps}), got {t.min().item()}..{t.max().item()}")
-    k = torch.div((num_train_timesteps - 1 - t.long()) * num_scales, num_train_timesteps, rounding_mode="floor")
+        raise ValueError(
+            f"timesteps must be in [0, {num_train_timesteps}), got {t.min().item()}..{t.max().item()}"
+        )
+    k = torch.div(
+        (num_train_timesteps - 1 - t.long()) * num_scales, num_train_timesteps, rounding_mode="floor"
+    )
     return k.clamp(0, num_scales - 1)
 
 
-def timestep_loss_weights(alphas_cumprod: Tensor, weighting: str, prediction_type: str = "epsilon",
-                          min_snr_gamma: float = 5.0) -> Tensor:
+def timestep_loss_weights(
+    alphas_cumprod: Tensor, weighting: str, prediction_type: str = "epsilon", min_snr_gamma: float = 5.0
+) -> Tensor:
     """gamma_t, the weight of the diffusion loss at each training timestep t (T,), normalised to mean 1.
 
     gamma_t weights the epsilon loss ||eps - eps_theta||^2 (DDIM's L_gamma form of the DDPM objective):

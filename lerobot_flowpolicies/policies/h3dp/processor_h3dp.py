@@ -19,7 +19,10 @@ from lerobot_flowpolicies.policies.h3dp.configuration_h3dp import H3DPConfig
 
 def make_h3dp_pre_post_processors(
     config: H3DPConfig, dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
     s = make_default_policy_processor_steps(config, dataset_stats)
     depth = DepthToMetresStep(cameras=_depth_cameras(config), depth_unit=config.depth_unit)
     return make_policy_processor_pipelines(

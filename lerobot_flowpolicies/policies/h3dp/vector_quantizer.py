@@ -18,7 +18,11 @@ def nearest_code(x: Tensor, codebook: Tensor) -> Tensor:
 
     Ties go to the lowest index (torch.argmin).
     """
-    dist = (x * x).sum(-1, keepdim=True) - 2.0 * x @ codebook.transpose(-1, -2) + (codebook * codebook).sum(-1).unsqueeze(-2)
+    dist = (
+        (x * x).sum(-1, keepdim=True)
+        - 2.0 * x @ codebook.transpose(-1, -2)
+        + (codebook * codebook).sum(-1).unsqueeze(-2)
+    )
     return dist.argmin(dim=-1)
 
 
@@ -50,12 +54,15 @@ class LayeredCodebook(nn.Module):
     def __init__(self, layers: int, num_codes: int, dim: int):
         super().__init__()
         self.layers, self.num_codes, self.dim = layers, num_codes, dim
-        self.weight = nn.Parameter(torch.empty(layers, num_codes, dim).uniform_(-1.0 / num_codes, 1.0 / num_codes))
+        self.weight = nn.Parameter(
+            torch.empty(layers, num_codes, dim).uniform_(-1.0 / num_codes, 1.0 / num_codes)
+        )
         self.register_buffer("initialized", torch.zeros((), dtype=torch.bool))
         self.register_buffer("usage", torch.ones(layers, num_codes))
         # codes moved by restart_dead since the policy's last update() (which clears it): training state only
-        self.register_buffer("restarted_since_update", torch.zeros(layers, num_codes, dtype=torch.bool),
-                             persistent=False)
+        self.register_buffer(
+            "restarted_since_update", torch.zeros(layers, num_codes, dtype=torch.bool), persistent=False
+        )
 
     def quantize(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """x (L, N, C) -> (codes (L, N, C) looked up with gradient to the codebook, indices (L, N))."""
@@ -64,18 +71,24 @@ class LayeredCodebook(nn.Module):
         return codes, idx
 
     @torch.no_grad()
-    def init_from_data(self, x: Tensor, start: int, stop: int, generator: torch.Generator | None = None) -> None:
+    def init_from_data(
+        self, x: Tensor, start: int, stop: int, generator: torch.Generator | None = None
+    ) -> None:
         """Set codes [start, stop) of every layer to random rows of x (L, N, C) (with replacement if N is small)."""
         n, count = x.shape[1], stop - start
         if count <= 0 or n == 0:
             return
         if n >= count:
-            rows = torch.stack([torch.randperm(n, generator=generator, device="cpu")[:count] for _ in range(self.layers)])
+            rows = torch.stack(
+                [torch.randperm(n, generator=generator, device="cpu")[:count] for _ in range(self.layers)]
+            )
         else:
             rows = torch.randint(0, n, (self.layers, count), generator=generator, device="cpu")
         rows = rows.to(x.device)
         picked = torch.gather(x, 1, rows.unsqueeze(-1).expand(-1, -1, self.dim))
-        self.weight.data[:, start:stop] = picked + 1e-3 * picked.std().clamp(min=1e-6) * torch.randn_like(picked)
+        self.weight.data[:, start:stop] = picked + 1e-3 * picked.std().clamp(min=1e-6) * torch.randn_like(
+            picked
+        )
         broadcast_from_main_(self.weight.data)
 
     @torch.no_grad()
@@ -85,7 +98,9 @@ class LayeredCodebook(nn.Module):
         A code is dead when its EMA of uses per batch drops below ``threshold``; its EMA is reset to 1 so
         it gets time to be picked. Returns how many codes were restarted (all layers).
         """
-        counts = torch.stack([torch.bincount(indices[i], minlength=self.num_codes) for i in range(self.layers)]).float()
+        counts = torch.stack(
+            [torch.bincount(indices[i], minlength=self.num_codes) for i in range(self.layers)]
+        ).float()
         all_reduce_sum_(counts)  # same usage, so the same dead codes, on every rank
         self.usage.mul_(decay).add_(counts, alpha=1.0 - decay)
         dead = self.usage < threshold
