@@ -46,6 +46,18 @@ def optimizer_step(policy, batch: dict, optimizer) -> float:
     return loss.item()
 
 
+# A 2-step lerobot-train on CPU that saves its checkpoint: the end-to-end tests' common flags.
+TWO_STEP_TRAIN_ARGS = [
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--steps=2",
+    "--batch_size=2",
+    "--num_workers=0",
+    "--save_freq=2",
+    "--wandb.enable=false",
+]
+
+
 def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict | None = None):
     """Run one of the installed console scripts (lerobot-train, flowpolicies-record, ...) as users do."""
     cmd = [str(BIN / args[0]), *args[1:]]

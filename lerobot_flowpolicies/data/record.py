@@ -306,16 +306,16 @@ def record(cfg: RecordConfig) -> Path:
         robot_type=env_cfg.type,
         use_videos=cfg.dataset.video,
     )
-    cfg_dict = {
-        "env": _env_fields(env_cfg),
+    # The labels' recipe: what each worker needs and what the recording file documents.
+    recipe = {
         "scene_flow": cfg.scene_flow,
         "flow_num_queries": cfg.flow_num_queries,
         "flow_horizon": cfg.flow_horizon,
         "flow_query_points": cfg.flow_query_points,
         "action_noise_std": cfg.action_noise_std,
         "action_noise_correlation": cfg.action_noise_correlation,
-        "expert_variant": cfg.expert_variant,
     }
+    cfg_dict = {"env": _env_fields(env_cfg), **recipe, "expert_variant": cfg.expert_variant}
     max_attempts = cfg.max_attempts or 5 * cfg.num_episodes
     seeds = range(cfg.seed_start, cfg.seed_start + max_attempts)
     kept, rejected, frames_written = [], [], 0
@@ -366,12 +366,7 @@ def record(cfg: RecordConfig) -> Path:
             "wall_s": wall,
             "frames_per_s": frames_written / wall if wall else 0.0,
             "num_workers": cfg.num_workers,
-            "scene_flow": cfg.scene_flow,
-            "flow_num_queries": cfg.flow_num_queries,
-            "flow_horizon": cfg.flow_horizon,
-            "flow_query_points": cfg.flow_query_points,
-            "action_noise_std": cfg.action_noise_std,
-            "action_noise_correlation": cfg.action_noise_correlation,
+            **recipe,
             "expert_variant": expert.variant,
         }
         (root / RECORDING_META).write_text(json.dumps(summary, indent=2))

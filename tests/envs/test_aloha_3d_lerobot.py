@@ -5,7 +5,7 @@ import json
 import pytest
 
 from lerobot_flowpolicies.integration import keys
-from tests.conftest import eval_one_episode, run_cli
+from tests.conftest import TWO_STEP_TRAIN_ARGS, eval_one_episode, run_cli
 
 ALOHA_SMALL = [
     "--env.type=aloha_3d",
@@ -66,14 +66,8 @@ def test_record_train_act_and_eval_aloha_3d(tmp_path):
             "--policy.pretrained_backbone_weights=null",
             "--dataset.repo_id=local/aloha_joint",
             f"--dataset.root={root}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            "--steps=2",
-            "--batch_size=2",
-            "--num_workers=0",
-            "--save_freq=2",
+            *TWO_STEP_TRAIN_ARGS,
             f"--output_dir={out}",
-            "--wandb.enable=false",
             "--policy.dim_model=64",
             "--policy.n_heads=2",
             "--policy.dim_feedforward=128",

@@ -22,7 +22,7 @@ import lerobot_flowpolicies  # noqa: F401  (registers the policy types and proce
 from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.integration.processor_steps import DepthToMetresStep
 from lerobot_flowpolicies.spatial.calibration import load_calibration_file
-from tests.conftest import run_cli
+from tests.conftest import TWO_STEP_TRAIN_ARGS, run_cli
 from tests.production.real_robot_data import (
     REAL_REPO_ID,
     build_real_robot_dataset,
@@ -34,16 +34,7 @@ from tests.production.real_robot_data import (
 FLOW_REPO_ID = "local/real_robot_like_flow"
 # 3dfdp's default workspace box (Meta-World): flow queries are chosen inside it, like the cloud's points.
 BOUNDS_MIN, BOUNDS_MAX = [-0.55, 0.3, 0.005], [0.38, 0.97, 0.8]
-COMMON_TRAIN_ARGS = [
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--steps=2",
-    "--batch_size=2",
-    "--num_workers=0",
-    "--save_freq=2",
-    "--log_freq=1",
-    "--wandb.enable=false",
-]
+COMMON_TRAIN_ARGS = [*TWO_STEP_TRAIN_ARGS, "--log_freq=1"]
 # Tiny models, as in tests/policies/*'s end-to-end tests.
 POLICY_ARGS = {
     "3dfdp": [
