@@ -33,6 +33,18 @@ def ignored_by_children(*signals: signal.Signals):
             signal.signal(sig, handler)
 
 
+@contextlib.contextmanager
+def sigint_default_for_children():
+    """Children started inside the block die on SIGINT, as under a foreground shell: a harness (and its
+    tests) started with ``nohup ... &`` inherits SIGINT ignored, and an ignored disposition survives exec;
+    a Python handler does not (exec resets it to the default)."""
+    saved = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, saved)
+
+
 def _sent(log: Path) -> list[str]:
     return [
         line.rsplit(" ", 1)[-1]
@@ -56,7 +68,8 @@ def test_a_child_that_finishes_keeps_its_exit_code_and_output(tmp_path):
 
 def test_deadline_stops_a_child_with_sigint_first(tmp_path):
     log = tmp_path / "int.log"
-    res = run_command(SLEEP, log, deadline_s=1, grace_s=600)
+    with sigint_default_for_children():
+        res = run_command(SLEEP, log, deadline_s=1, grace_s=600)
     assert res.interrupted and res.returncode == -signal.SIGINT
     assert _sent(log) == ["SIGINT"]  # it obeyed: nothing harder was sent
 
@@ -118,7 +131,7 @@ def test_a_failing_harness_does_not_leave_its_child_running(tmp_path):
         pids.append(int(line))
         raise RuntimeError("the harness broke")
 
-    with pytest.raises(RuntimeError, match="the harness broke"):
+    with sigint_default_for_children(), pytest.raises(RuntimeError, match="the harness broke"):
         run_command(["sh", "-c", "echo $$; exec sleep 60"], tmp_path / "broken.log", on_line=on_line)
     (pid,) = pids
     assert not Path(f"/proc/{pid}").exists()  # interrupted and reaped, not orphaned
