@@ -22,27 +22,28 @@ SLEEP = ["sleep", "60"]
 
 
 @contextlib.contextmanager
-def ignored_by_children(*signals: signal.Signals):
-    """Children started inside the block ignore ``signals`` from their first instruction on: an ignored
-    disposition survives fork and exec, so there is no start-up window in which the signal still kills."""
-    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in signals}
+def _handled_in_this_process(handler, *signals: signal.Signals):
+    """Sets ``handler`` for ``signals`` in the test process for the block; children started inside it
+    inherit what exec keeps of it (an ignored disposition, or the default for a Python handler)."""
+    saved = {sig: signal.signal(sig, handler) for sig in signals}
     try:
         yield
     finally:
-        for sig, handler in saved.items():
-            signal.signal(sig, handler)
+        for sig, previous in saved.items():
+            signal.signal(sig, previous)
 
 
-@contextlib.contextmanager
+def ignored_by_children(*signals: signal.Signals):
+    """Children started inside the block ignore ``signals`` from their first instruction on: an ignored
+    disposition survives fork and exec, so there is no start-up window in which the signal still kills."""
+    return _handled_in_this_process(signal.SIG_IGN, *signals)
+
+
 def sigint_default_for_children():
     """Children started inside the block die on SIGINT, as under a foreground shell: a harness (and its
     tests) started with ``nohup ... &`` inherits SIGINT ignored, and an ignored disposition survives exec;
     a Python handler does not (exec resets it to the default)."""
-    saved = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, saved)
+    return _handled_in_this_process(signal.default_int_handler, signal.SIGINT)
 
 
 def _sent(log: Path) -> list[str]:
