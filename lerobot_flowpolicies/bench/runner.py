@@ -39,6 +39,7 @@ from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package
 from lerobot_flowpolicies.bench.presets import PolicyPreset, cli_value, resolve_preset, select_input_features
 from lerobot_flowpolicies.bench.results import SCHEMA_VERSION, safe_name, write_result
 from lerobot_flowpolicies.bench.subproc import CommandResult, child_env, executable, run_command
+from lerobot_flowpolicies.integration import keys
 
 log = logging.getLogger("flowpolicies.bench")
 
@@ -184,6 +185,45 @@ def _finished_training(run_dir: Path) -> TrainOutcome | None:
         done.get("resumed_from_step"),
         done.get("commit"),
     )
+
+
+# LeRobot's single-camera image key (lerobot.utils.constants.OBS_IMAGE), an RGB input like rgb_key(cam).
+_OBS_IMAGE = "observation.image"
+OBSERVE_RGB_FLAG = "--env.observe_rgb"
+
+
+def is_rgb_feature(key: str) -> bool:
+    """An RGB image input (``keys.rgb_key``); a depth image shares its prefix (``keys.depth_key``) and is not."""
+    prefix = keys.rgb_key("")
+    if key == _OBS_IMAGE:
+        return True
+    if not key.startswith(prefix):
+        return False
+    return key != keys.depth_key(key[len(prefix) :].removesuffix("_depth"))
+
+
+def checkpoint_reads_rgb(config: dict) -> bool:
+    """Whether a policy config (a checkpoint's config.json) reads RGB: an RGB image among its input
+    features, or the point cloud's colour columns (3dfdp's ``use_point_cloud_rgb``). A config without
+    input features takes them from the env, images included, so it counts as reading RGB."""
+    features = config.get("input_features") or {}
+    if not features:
+        return True
+    return any(is_rgb_feature(k) for k in features) or bool(config.get("use_point_cloud_rgb") or False)
+
+
+def _env_has_option(env_type: str, option: str) -> bool:
+    import dataclasses
+
+    from lerobot.envs.configs import EnvConfig
+
+    import lerobot_flowpolicies.envs.configs  # noqa: F401  (registers metaworld_3d, aloha_3d)
+
+    try:
+        cls = EnvConfig.get_choice_class(env_type)
+    except KeyError:
+        return False
+    return any(f.name == option for f in dataclasses.fields(cls))
 
 
 def _read_json(path: Path) -> dict | None:
@@ -725,6 +765,18 @@ class Bench:
         return outcome
 
     # -- 3. evaluation ----------------------------------------------------------------------------
+    def observe_rgb_args(self, run: RunSpec, checkpoint: Path) -> list[str]:
+        """``--env.observe_rgb=false`` for a checkpoint that reads no RGB (its own config.json decides), in an
+        env that has the option: the env skips its RGB pass, the rest of the observation is the same bytes
+        (docs/speed.md). A protocol that sets the flag itself (env_args, eval_args) wins."""
+        given = [*self.env_args(), *self.cfg.eval_args]
+        if any(a == OBSERVE_RGB_FLAG or a.startswith(OBSERVE_RGB_FLAG + "=") for a in given):
+            return []
+        config = _read_json(Path(checkpoint) / "config.json")
+        if config is None or checkpoint_reads_rgb(config) or not _env_has_option(run.env, "observe_rgb"):
+            return []
+        return [f"{OBSERVE_RGB_FLAG}=false"]
+
     def eval_command(self, run: RunSpec, checkpoint: Path, out_dir: Path, n_episodes: int) -> list[str]:
         return [
             executable("lerobot-eval"),
@@ -733,6 +785,7 @@ class Bench:
             f"--env.type={run.env}",
             f"--env.task={run.task}",
             *self.env_args(),
+            *self.observe_rgb_args(run, checkpoint),
             f"--eval.n_episodes={n_episodes}",
             f"--eval.batch_size={min(self.cfg.eval_batch_size, n_episodes)}",
             f"--eval.use_async_envs={cli_value(self.cfg.eval_batch_size > 1)}",

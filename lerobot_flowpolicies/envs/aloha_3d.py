@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
-from lerobot_flowpolicies.envs.cameras import CameraRig  # noqa: E402
+from lerobot_flowpolicies.envs.cameras import CameraRig, depth_preview  # noqa: E402
 from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
 from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
 from lerobot_flowpolicies.integration.keys import env_depth_key  # noqa: E402
@@ -91,6 +91,7 @@ class Aloha3DEnv(gym.Env):
         visualization_width: int = 640,
         segmentation: bool = False,
         video_frames: str = "observation",
+        observe_rgb: bool = True,
         antialias: bool = False,
         mocap_markers: bool = True,
         top_fovy: float | None = None,
@@ -112,6 +113,7 @@ class Aloha3DEnv(gym.Env):
         self.render_mode = render_mode
         self.visualization_size = (visualization_height, visualization_width)
         self.video_frames = check_video_frames(video_frames)
+        self.observe_rgb = bool(observe_rgb)
         self.segmentation = segmentation
         self._max_episode_steps = episode_length
         self._model = None
@@ -125,7 +127,12 @@ class Aloha3DEnv(gym.Env):
 
         h, w = image_height, image_width
         obs = {
-            "pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras}),
+            # no "pixels" without the RGB pass (observe_rgb=False): see Env3DConfig.observe_rgb
+            **(
+                {"pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras})}
+                if self.observe_rgb
+                else {}
+            ),
             "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
             "point_cloud": spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32),
             "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
@@ -292,7 +299,7 @@ class Aloha3DEnv(gym.Env):
 
     # -- observations -------------------------------------------------------------------------
     def _observe(self) -> dict[str, Any]:
-        frames = self._rig.render(self._data, segmentation=self.segmentation)
+        frames = self._rig.render(self._data, rgb=self.observe_rgb, segmentation=self.segmentation)
         self.last_frames = frames
         obs, self.last_point_body_ids = camera_observation(
             frames,
@@ -301,6 +308,7 @@ class Aloha3DEnv(gym.Env):
             self.bounds,
             self._rig.zfar,
             self._model.geom_bodyid if self.segmentation else None,
+            rgb=self.observe_rgb,
         )
         obs["agent_pos"] = self.qpos14()
         obs["ee_pose"] = self.ee_pose()
@@ -401,7 +409,8 @@ class Aloha3DEnv(gym.Env):
     def render(self) -> np.ndarray:
         self._ensure_env()
         if self.video_frames == "observation" and self.last_frames is not None:
-            return self.last_frames[self.cameras[0]].rgb.copy()
+            frame = self.last_frames[self.cameras[0]]
+            return frame.rgb.copy() if self.observe_rgb else depth_preview(frame.depth)
         if self._viz_rig is None:
             h, w = self.visualization_size
             self._viz_rig = CameraRig(self._model, [self.cameras[0]], h, w)

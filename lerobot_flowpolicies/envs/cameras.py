@@ -147,3 +147,21 @@ class CameraRig:
                 segmentation=out_seg,
             )
         return frames
+
+
+def depth_preview(depth: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8 grey, near = bright, background (0) black: a video frame of what a
+    policy observed when the env renders no RGB. Scaled per frame between the nearest and farthest hit
+    (40..255, so the farthest surface still stands out from the background)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim == 3 and depth.shape[-1] == 1:
+        depth = depth[..., 0]
+    if depth.ndim != 2:
+        raise ValueError(f"depth_preview: expected an (H, W) or (H, W, 1) depth map, got shape {depth.shape}")
+    grey = np.zeros(depth.shape, np.uint8)
+    hit = np.isfinite(depth) & (depth > 0)
+    if hit.any():
+        near, far = float(depth[hit].min()), float(depth[hit].max())
+        closeness = (far - depth[hit]) / (far - near) if far > near else np.ones(int(hit.sum()), np.float32)
+        grey[hit] = np.round(40.0 + 215.0 * closeness).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)

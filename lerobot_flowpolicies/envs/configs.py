@@ -11,8 +11,8 @@ from lerobot.processor import PolicyProcessorPipeline
 
 from lerobot_flowpolicies.integration import keys
 
-# What `render()` (LeRobot's eval videos) returns: the first camera's RGB frame of the last observation,
-# at no cost, or a second render pass at the visualization size, which costs about as much as the
+# What `render()` (LeRobot's eval videos) returns: the first camera's RGB frame of the last observation
+# (its depth as a grey image with observe_rgb=false), at no cost, or a second render pass at the visualization size, which costs about as much as the
 # observation itself in software GL and so doubles an evaluation episode's time.
 VIDEO_FRAMES = ("observation", "render")
 
@@ -45,6 +45,12 @@ class Env3DConfig(EnvConfig):
     # Size of `render()` frames with video_frames="render".
     visualization_height: int = 256
     visualization_width: int = 256
+    # false: no RGB pass (most of a step's time, docs/speed.md) for policies that never read RGB (3dfdp
+    # with xyz-only clouds). The observation then has no "pixels" and the features no images, so a policy
+    # that needs them fails naming the key; the point cloud stays (N, 6) with colour columns 0; depth,
+    # calibration, xyz, state and ee pose are the same bytes. Videos (video_frames="observation") show
+    # the first camera's depth.
+    observe_rgb: bool = True
 
     state_dim: int = 0
     action_dim: int = 0
@@ -61,6 +67,7 @@ class Env3DConfig(EnvConfig):
             "visualization_height": self.visualization_height,
             "visualization_width": self.visualization_width,
             "video_frames": self.video_frames,
+            "observe_rgb": self.observe_rgb,
         }
 
     def _build_features(self):
@@ -78,8 +85,9 @@ class Env3DConfig(EnvConfig):
             "ee_pose": keys.OBS_EE_POSE,
         }
         for cam in self.cameras:
-            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
-            self.features_map[f"pixels/{cam}"] = keys.rgb_key(cam)
+            if self.observe_rgb:
+                self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
+                self.features_map[f"pixels/{cam}"] = keys.rgb_key(cam)
             self.features[f"depth/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
             self.features_map[f"depth/{cam}"] = keys.depth_key(cam)
             self.features[f"intrinsics/{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))

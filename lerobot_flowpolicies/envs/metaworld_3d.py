@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_flowpolicies.envs.cameras import CameraRig
+from lerobot_flowpolicies.envs.cameras import CameraRig, depth_preview
 from lerobot_flowpolicies.envs.configs import check_video_frames
 from lerobot_flowpolicies.envs.observation import camera_observation
 from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
@@ -48,6 +48,7 @@ class MetaWorld3DEnv(gym.Env):
         visualization_width: int = 256,
         segmentation: bool = False,
         video_frames: str = "observation",
+        observe_rgb: bool = True,
     ):
         super().__init__()
         tables = metaworld_task_tables()
@@ -65,6 +66,7 @@ class MetaWorld3DEnv(gym.Env):
         self.render_mode = render_mode
         self.visualization_size = (visualization_height, visualization_width)
         self.video_frames = check_video_frames(video_frames)
+        self.observe_rgb = bool(observe_rgb)
         self.segmentation = segmentation
         self._max_episode_steps = episode_length
         self._env = None
@@ -76,7 +78,12 @@ class MetaWorld3DEnv(gym.Env):
 
         h, w = image_height, image_width
         obs = {
-            "pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras}),
+            # no "pixels" without the RGB pass (observe_rgb=False): see Env3DConfig.observe_rgb
+            **(
+                {"pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras})}
+                if self.observe_rgb
+                else {}
+            ),
             "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
             "point_cloud": spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32),
             "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
@@ -134,7 +141,7 @@ class MetaWorld3DEnv(gym.Env):
     # -- observations -------------------------------------------------------------------------
     def _observe(self, raw_obs: np.ndarray) -> dict[str, Any]:
         self.last_raw_obs = raw_obs
-        frames = self._rig.render(self._env.data, segmentation=self.segmentation)
+        frames = self._rig.render(self._env.data, rgb=self.observe_rgb, segmentation=self.segmentation)
         self.last_frames = frames
         obs, self.last_point_body_ids = camera_observation(
             frames,
@@ -143,6 +150,7 @@ class MetaWorld3DEnv(gym.Env):
             self.bounds,
             self._rig.zfar,
             self._env.model.geom_bodyid if self.segmentation else None,
+            rgb=self.observe_rgb,
         )
         obs["agent_pos"] = raw_obs[:STATE_DIM].astype(np.float64)
         obs["ee_pose"] = self.ee_pose()
@@ -196,7 +204,8 @@ class MetaWorld3DEnv(gym.Env):
     def render(self) -> np.ndarray:
         self._ensure_env()
         if self.video_frames == "observation" and self.last_frames is not None:
-            return self.last_frames[self.cameras[0]].rgb.copy()
+            frame = self.last_frames[self.cameras[0]]
+            return frame.rgb.copy() if self.observe_rgb else depth_preview(frame.depth)
         if self._viz_rig is None:
             h, w = self.visualization_size
             self._viz_rig = CameraRig(

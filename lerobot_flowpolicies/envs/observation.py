@@ -16,10 +16,19 @@ def camera_observation(
     bounds: tuple,
     zfar: float,
     geom_body_ids: np.ndarray | None = None,
+    rgb: bool = True,
 ) -> tuple[dict, np.ndarray | None]:
     """RGB, depth, calibration and the cropped FPS point cloud; plus each point's body id when
-    ``geom_body_ids`` (model.geom_bodyid) is given and the frames carry segmentation."""
-    colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in cameras]
+    ``geom_body_ids`` (model.geom_bodyid) is given and the frames carry segmentation.
+
+    ``rgb=False`` (frames rendered without the RGB pass): no "pixels" entry, so nothing downstream can
+    read a blank image as if it were one; the cloud keeps its (N, 6) layout with colour columns 0 (the
+    sampling only looks at xyz, so the points are the same).
+    """
+    if rgb:
+        colors = [frames[c].rgb.astype(np.float32) / 255.0 for c in cameras]
+    else:
+        colors = [np.zeros((*frames[c].depth.shape, 3), np.float32) for c in cameras]
     if geom_body_ids is not None:
         body_of_geom = np.append(geom_body_ids, -1)  # segmentation -1 (no geom) -> body -1
         colors = [
@@ -45,7 +54,8 @@ def camera_observation(
     if geom_body_ids is not None:
         body_ids = cloud[:, 6].astype(np.int64)
         cloud = cloud[:, :6]
-    obs = {"pixels": {c: frames[c].rgb for c in cameras}, "point_cloud": cloud}
+    obs = {"pixels": {c: frames[c].rgb for c in cameras}} if rgb else {}
+    obs["point_cloud"] = cloud
     for c in cameras:
         obs[env_depth_key(c)] = frames[c].depth[..., None]
         obs[f"intrinsics.{c}"] = frames[c].intrinsics
