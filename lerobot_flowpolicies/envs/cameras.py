@@ -151,8 +151,9 @@ class CameraRig:
 
 def depth_preview(depth: np.ndarray) -> np.ndarray:
     """(H, W) metres -> (H, W, 3) uint8 grey, near = bright, background (0) black: a video frame of what a
-    policy observed when the env renders no RGB. Scaled per frame between the nearest and farthest hit
-    (40..255, so the farthest surface still stands out from the background)."""
+    policy observed when the env renders no RGB. Linear in inverse depth between the nearest and farthest
+    hit of the frame (40..255, so the farthest surface still stands out from the background): the far floor
+    of a scene takes little of the scale and the workspace keeps its contrast."""
     depth = np.asarray(depth, dtype=np.float32)
     if depth.ndim == 3 and depth.shape[-1] == 1:
         depth = depth[..., 0]
@@ -161,7 +162,8 @@ def depth_preview(depth: np.ndarray) -> np.ndarray:
     grey = np.zeros(depth.shape, np.uint8)
     hit = np.isfinite(depth) & (depth > 0)
     if hit.any():
-        near, far = float(depth[hit].min()), float(depth[hit].max())
-        closeness = (far - depth[hit]) / (far - near) if far > near else np.ones(int(hit.sum()), np.float32)
+        inverse = 1.0 / depth[hit].astype(np.float64)
+        lo, hi = inverse.min(), inverse.max()
+        closeness = (inverse - lo) / (hi - lo) if hi > lo else np.ones_like(inverse)
         grey[hit] = np.round(40.0 + 215.0 * closeness).astype(np.uint8)
     return np.repeat(grey[..., None], 3, axis=-1)

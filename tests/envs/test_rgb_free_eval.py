@@ -75,10 +75,11 @@ def test_aloha_observations_without_rgb_equal_those_with_it():
 
 
 def test_depth_preview_hand_computed():
-    depth = np.array([[0.0, 1.0], [2.0, 1.5]], np.float32)
+    depth = np.array([[0.0, 1.0], [4.0, 2.0]], np.float32)
     out = depth_preview(depth[..., None])
     assert out.dtype == np.uint8 and out.shape == (2, 2, 3)
-    expected = np.array([[0, 255], [40, 148]], np.uint8)  # near bright; 40 + 215 * 0.5 = 147.5 -> 148
+    # linear in 1 / depth: 2 m is (1/2 - 1/4) / (1 - 1/4) = 1/3 of the way from far to near: 40 + 71.7
+    expected = np.array([[0, 255], [40, 112]], np.uint8)
     for c in range(3):
         np.testing.assert_array_equal(out[..., c], expected)
     np.testing.assert_array_equal(depth_preview(np.zeros((3, 4), np.float32)), np.zeros((3, 4, 3), np.uint8))
