@@ -5,4 +5,9 @@ source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
 # Lint and format first (seconds): LeRobot's ruff rules, configured in pyproject.toml.
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
-exec .venv/bin/python -m pytest -p no:cacheprovider -q -rs tests "$@"
+# One worker per core (pytest-xdist); each test module stays in one worker (tests/conftest.py), so its
+# recordings and trainings are made once. Arguments replace the default `tests`, e.g. one file.
+# One math thread per worker: two workers with a thread pool each would oversubscribe the cores.
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
+[ $# -gt 0 ] || set -- tests
+exec .venv/bin/python -m pytest -p no:cacheprovider -q -rs -n auto --dist loadgroup "$@"

@@ -4,6 +4,7 @@ import atexit
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +35,26 @@ METAWORLD_TEST_ENV_ARGS = [
     "--env.num_points=512",
     "--env.episode_length=150",
 ]
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (`-n 2 --dist loadgroup`, what .ci/test.sh runs) each test module runs in one
+    worker, so its module-scoped fixtures (a recording, a server, a DDP run) are built once, and the tests
+    that share the session's 2-step trainings (`tiny_training`) run in one worker, so none is trained twice."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        group = (
+            "tiny_training" if "tiny_training" in getattr(item, "fixturenames", ()) else item.module.__name__
+        )
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on now (servers and DDP rendezvous of parallel tests never collide)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def optimizer_step(policy, batch: dict, optimizer) -> float:
@@ -114,15 +135,18 @@ def metaworld_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_training(metaworld_dataset, tmp_path_factory):
-    """policy type -> its one 2-step `lerobot-train` on `metaworld_dataset`, run once per session.
+    """policy type -> its one 4-step `lerobot-train` on `metaworld_dataset` (checkpoints at steps 2 and 4),
+    run once per session.
 
     LeRobot's own train entry point with ``--policy.push_to_hub=true``, the Hub's three network calls
-    replaced by a local folder (tests/production/hub_capture.py): the policies' end-to-end tests evaluate
-    and reload its checkpoint, the Hub round trip checks what it pushed, so neither trains a second time.
-    Returns a namespace: train_args, repo_id, checkpoint (checkpoints/last/pretrained_model), pushed
-    (the captured repo), capture (its commits.jsonl folder).
+    replaced by a local folder (tests/production/hub_capture.py), every step's exact loss and weight hash
+    recorded (tests/production/record_train.py): the policies' end-to-end tests evaluate and reload its
+    checkpoint, the Hub round trip checks what it pushed, the resume tests continue it from step 2, so
+    none of them trains a second time. Returns a namespace: train_args, repo_id, output_dir, checkpoint
+    (checkpoints/last/pretrained_model), steps ({step: record}), pushed (the captured repo), capture (its
+    commits.jsonl folder).
     """
-    from tests.production.record_train import train_args
+    from tests.production.record_train import read_step_log, train_args
 
     cache: dict[str, SimpleNamespace] = {}
 
@@ -132,21 +156,25 @@ def tiny_training(metaworld_dataset, tmp_path_factory):
             repo_id = f"user/{policy_type}_hub_test"
             args = [
                 a
-                for a in train_args(policy_type, metaworld_dataset, base / "train", steps=2, save_freq=2)
+                for a in train_args(policy_type, metaworld_dataset, base / "train", steps=4, save_freq=2)
                 if a != "--policy.push_to_hub=false"
             ] + ["--policy.push_to_hub=true", f"--policy.repo_id={repo_id}"]
             capture = base / "hub"
             run_cli(
                 ["python", "-m", "tests.production.hub_capture", str(capture), *args],
                 timeout=600,
-                env={"PYTHONPATH": str(REPO)},
+                env={"PYTHONPATH": str(REPO), "FLOWPOLICIES_STEP_LOG": str(base / "steps")},
             )
+            steps = read_step_log(base / "steps")
+            assert sorted(steps) == [1, 2, 3, 4], sorted(steps)
             cache[policy_type] = SimpleNamespace(
                 train_args=args,
                 repo_id=repo_id,
                 capture=capture,
                 pushed=capture / repo_id,
+                output_dir=base / "train",
                 checkpoint=base / "train" / "checkpoints" / "last" / "pretrained_model",
+                steps=steps,
             )
         return cache[policy_type]
 

@@ -8,10 +8,12 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from lerobot_flowpolicies.bench import report
+from lerobot_flowpolicies.bench.cli import main as bench_main
 from lerobot_flowpolicies.bench.configs import RunConfig
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
 from lerobot_flowpolicies.bench.presets import (
@@ -964,74 +966,6 @@ def test_plots_put_ablations_in_their_own_figure_and_drop_stale_files(tmp_path):
     assert (results / "plots" / "diagram.png").exists()
 
 
-# -- one tiny real run -------------------------------------------------------------------------------
-@pytest.mark.slow
-def test_cpu_smoke_protocol_end_to_end_with_builtin_diffusion(tmp_path):
-    """The real chain: flowpolicies-record -> lerobot-edit-dataset -> lerobot-train -> lerobot-eval
-    -> result JSON -> table + plot, all in tmp_path (never the repository's docs/results)."""
-    repo_results = sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*"))
-    results, work = tmp_path / "results", tmp_path / "work"
-    args = [
-        str(BIN / "flowpolicies-bench"),
-        "run",
-        "--config_path=configs/protocols/cpu-smoke.json",
-        "--n_demos=1",
-        "--train_steps=4",
-        "--batch_size=4",
-        "--log_freq=2",
-        "--save_freq=2",
-        "--n_eval_episodes=1",
-        "--curve_eval_episodes=0",
-        '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
-        '--record_args=["--flow_num_queries=16"]',
-        f"--results_dir={results}",
-        f"--work_dir={work}",
-        "--num_threads=1",
-    ]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    rows = load_results(results, "success")
-    assert len(rows) == 1
-    row = rows[0]
-    assert row["policy"] == "diffusion" and row["preset"] == "cpu-smoke" and row["train_steps"] == 4
-    assert row["n_eval_episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0
-    assert (
-        row["commit"] == json.loads((work / "runs" / row["run_id"] / "train_done.json").read_text())["commit"]
-    )
-    assert row["eval_seeds"][0] == 100000 and max(row["demo_seeds"]) < 100000
-    assert any("lerobot-train" in c for c in row["commands"]) and any(
-        "lerobot-eval" in c for c in row["commands"]
-    )
-    assert "observation.point_cloud" not in row["dataset"]["train_columns"]
-    assert (results / "README.md").read_text().count("diffusion_cpu") >= 2
-    assert (results / "plots" / "success_cpu-smoke_metaworld_3d.png").exists()
-    # resume: a second invocation skips the finished run without starting any CLI
-    proc2 = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
-    assert proc2.returncode == 0 and re.search(r"done, skipping", proc2.stdout), proc2.stdout[-2000:]
-
-    # a training killed after its step-2 checkpoint continues from there with lerobot-train --resume
-    run_dir = work / "runs" / row["run_id"]
-    ckpts = run_dir / "train" / "checkpoints"
-    step2_weights = (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes()
-    shutil.rmtree(ckpts / "000004")
-    (ckpts / "last").unlink()
-    (ckpts / "last").symlink_to("000002")
-    for path in (run_dir / "train_done.json", results / f"{row['run_id']}.json"):
-        path.unlink()
-    shutil.rmtree(run_dir / "eval")
-    proc3 = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
-    assert proc3.returncode == 0, proc3.stdout[-3000:] + proc3.stderr[-5000:]
-    assert "resuming from step 2 of 4" in proc3.stdout
-    (resumed,) = load_results(results, "success")
-    assert resumed["resumed_from_step"] == 2 and resumed["train_steps"] == 4
-    assert resumed["commands"][-2].endswith("train_config.json --resume=true")
-    # it continued (LeRobot restored step 2's state; exactness is tests/production/test_resume.py's subject)
-    assert "Resuming data order" in (run_dir / "train.log").read_text(errors="replace")
-    assert (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes() == step2_weights
-    assert json.loads((ckpts / "000004" / "training_state" / "training_step.json").read_text())["step"] == 4
-    assert sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*")) == repo_results
-
-
 def test_flow_error_rows_are_reported_beside_success(tmp_path):
     import json
 
@@ -1090,54 +1024,121 @@ def test_flow_error_rows_are_reported_beside_success(tmp_path):
     )
 
 
-@pytest.mark.slow
-def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
-    """`flowpolicies-bench run` a 2-step 3dfdp, then `flow-error`: held-out episodes recorded with fresh
-    seeds, the zero-motion baseline equal to the held-out labels' own mean displacement norm."""
-    import json
+# -- one tiny real run, shared by the end-to-end tests below ----------------------------------------
+SMOKE_ENV_ARGS = '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]'
 
-    import numpy as np
-    import pandas as pd
 
-    results, work = tmp_path / "results", tmp_path / "work"
+@pytest.fixture(scope="module")
+def smoke_bench(tmp_path_factory):
+    """One real `flowpolicies-bench run` of the cpu-smoke protocol for LeRobot's diffusion and 3dfdp_cpu:
+    flowpolicies-record -> lerobot-edit-dataset -> lerobot-train -> lerobot-eval -> result JSONs -> table +
+    plots, all in a tmp dir (never the repository's docs/results). The tests below read it in file order
+    (one module: one xdist worker), the resume test last but one, the flow-error test last."""
+    root = tmp_path_factory.mktemp("smoke_bench")
+    results, work = root / "results", root / "work"
+    repo_results = sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*"))
     common = [
         "--config_path=configs/protocols/cpu-smoke.json",
-        "--policies=[3dfdp_cpu]",
         "--n_demos=1",
-        '--env_args=["--env.episode_length=60","--env.image_height=64","--env.image_width=64","--env.num_points=256"]',
-        '--record_args=["--flow_num_queries=16"]',
-        '--train_args=["--policy.num_query_points=16"]',
+        SMOKE_ENV_ARGS,
         f"--results_dir={results}",
         f"--work_dir={work}",
         "--num_threads=1",
     ]
-    bench = [str(BIN / "flowpolicies-bench")]
-    missing = subprocess.run(
-        [*bench, "flow-error", *common], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT
-    )
-    assert missing.returncode != 0
-    assert (
-        "no finished training" in missing.stderr
-        and "train it first with `flowpolicies-bench run" in missing.stderr
-    )
-
     run = [
-        *bench,
+        str(BIN / "flowpolicies-bench"),
         "run",
         *common,
-        "--train_steps=2",
-        "--batch_size=2",
-        "--save_freq=0",
+        "--policies=[diffusion_cpu,3dfdp_cpu]",
+        "--train_steps=4",
+        "--batch_size=4",
+        "--log_freq=2",
+        "--save_freq=2",
         "--n_eval_episodes=1",
         "--curve_eval_episodes=0",
     ]
-    proc = subprocess.run(run, capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    proc = subprocess.run(run, capture_output=True, text=True, timeout=1200, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    return SimpleNamespace(
+        run=run, common=common, results=results, work=work, stdout=proc.stdout, repo_results=repo_results
+    )
+
+
+def _smoke_row(smoke_bench, label: str) -> dict:
+    (row,) = [r for r in load_results(smoke_bench.results, "success") if r["policy_label"] == label]
+    return row
+
+
+@pytest.mark.slow
+def test_cpu_smoke_protocol_end_to_end(smoke_bench, monkeypatch, capsys):
+    rows = load_results(smoke_bench.results, "success")
+    assert sorted(r["policy_label"] for r in rows) == ["3dfdp_cpu", "diffusion_cpu"]
+    row = _smoke_row(smoke_bench, "diffusion_cpu")
+    assert row["policy"] == "diffusion" and row["preset"] == "cpu-smoke" and row["train_steps"] == 4
+    assert row["n_eval_episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0
+    run_dir = smoke_bench.work / "runs" / row["run_id"]
+    assert row["commit"] == json.loads((run_dir / "train_done.json").read_text())["commit"]
+    assert row["eval_seeds"][0] == 100000 and max(row["demo_seeds"]) < 100000
+    assert any("lerobot-train" in c for c in row["commands"]) and any(
+        "lerobot-eval" in c for c in row["commands"]
+    )
+    assert "observation.point_cloud" not in row["dataset"]["train_columns"]
+    flow_row = _smoke_row(smoke_bench, "3dfdp_cpu")
+    assert "observation.point_cloud" in flow_row["dataset"]["train_columns"]
+    assert flow_row["dataset"]["repo_id"] == row["dataset"]["repo_id"]  # one recording serves both
+    readme = (smoke_bench.results / "README.md").read_text()
+    assert readme.count("diffusion_cpu") >= 2 and readme.count("3dfdp_cpu") >= 2
+    assert (smoke_bench.results / "plots" / "success_cpu-smoke_metaworld_3d.png").exists()
+    # resume: a second invocation (the console script's main, in process) skips both finished runs
+    monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", _no_subprocess)
+    monkeypatch.chdir(REPO_ROOT)
+    assert bench_main(smoke_bench.run[1:]) == 0
+    out = capsys.readouterr().out
+    assert len(re.findall(r"done, skipping", out)) == 2, out[-2000:]
+    assert sorted(p.name for p in (REPO_ROOT / "docs" / "results").glob("**/*")) == smoke_bench.repo_results
+
+
+@pytest.mark.slow
+def test_a_training_killed_after_a_checkpoint_resumes_from_it(smoke_bench, monkeypatch, capsys):
+    """lerobot-train --resume from the step-2 checkpoint (exactness is tests/production/test_resume.py's)."""
+    row = _smoke_row(smoke_bench, "diffusion_cpu")
+    run_dir = smoke_bench.work / "runs" / row["run_id"]
+    ckpts = run_dir / "train" / "checkpoints"
+    step2_weights = (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes()
+    shutil.rmtree(ckpts / "000004")
+    (ckpts / "last").unlink()
+    (ckpts / "last").symlink_to("000002")
+    for path in (run_dir / "train_done.json", smoke_bench.results / f"{row['run_id']}.json"):
+        path.unlink()
+    shutil.rmtree(run_dir / "eval")
+    monkeypatch.chdir(REPO_ROOT)
+    assert bench_main(smoke_bench.run[1:]) == 0  # the console script's main, in process
+    out = capsys.readouterr().out
+    assert "resuming from step 2 of 4" in out and "done, skipping" in out, out[-3000:]  # 3dfdp's is done
+    resumed = _smoke_row(smoke_bench, "diffusion_cpu")
+    assert resumed["resumed_from_step"] == 2 and resumed["train_steps"] == 4
+    assert resumed["commands"][-2].endswith("train_config.json --resume=true")
+    assert "Resuming data order" in (run_dir / "train.log").read_text(errors="replace")
+    assert (ckpts / "000002" / "pretrained_model" / "model.safetensors").read_bytes() == step2_weights
+    assert json.loads((ckpts / "000004" / "training_state" / "training_step.json").read_text())["step"] == 4
+
+
+@pytest.mark.slow
+def test_flow_error_command_measures_a_finished_3dfdp_run(smoke_bench, monkeypatch):
+    """`flow-error` on the smoke run's 3dfdp: held-out episodes recorded with fresh seeds, the zero-motion
+    baseline equal to the held-out labels' own mean displacement norm."""
+    import numpy as np
+    import pandas as pd
+
+    bench = [str(BIN / "flowpolicies-bench"), "flow-error", *smoke_bench.common]
+    monkeypatch.chdir(REPO_ROOT)
+    with pytest.raises(BenchError, match="no finished training") as missing:
+        bench_main([*bench[1:], "--policies=[3dfdp_cpu_flowdetach]"])  # the console script's main
+    assert "train it first with `flowpolicies-bench run" in str(missing.value)
     proc = subprocess.run(
         [
             *bench,
-            "flow-error",
-            *common,
+            "--policies=[3dfdp_cpu]",
             "--heldout_episodes=1",
             "--heldout_seed_start=300",
             "--plan_sources=true",
@@ -1148,20 +1149,20 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
         cwd=REPO_ROOT,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    (path,) = (results / "flow").glob("flow_error__*.json")
+    (path,) = (smoke_bench.results / "flow").glob("flow_error__*.json")
     row = json.loads(path.read_text())
     assert row["kind"] == "flow_error" and row["policy_label"] == "3dfdp_cpu"
     assert len(row["heldout_seeds"]) == 1 and row["heldout_seeds"][0] >= 300  # the expert may reject a seed
-    assert row["train_steps"] == 2 and row["trained_by"].endswith(".json")
+    assert row["train_steps"] == 4 and row["trained_by"].endswith(".json")
     assert any("flowpolicies-record" in c and "--seed_start=300" in c for c in row["commands"])
     assert np.isfinite(row["flow_epe_mm"]) and row["flow_epe_mm"] > 0
     plans = row["action_l1_by_plan"]
     assert sorted(plans) == ["ground_truth", "predicted", "zero"] and all(
         np.isfinite(v) and v > 0 for v in plans.values()
     )
-    assert len(set(plans.values())) == 3  # the plan really conditions the 2-step generator
+    assert len(set(plans.values())) == 3  # the plan really conditions the 4-step generator
 
-    (heldout,) = [p for p in (work / "datasets").iterdir() if p.is_dir() and "_n1_s300" in p.name]
+    (heldout,) = [p for p in (smoke_bench.work / "datasets").iterdir() if p.is_dir() and "_n1_s300" in p.name]
     frames = pd.concat(pd.read_parquet(f) for f in sorted((heldout / "data").glob("**/*.parquet")))
     disp = np.stack(
         [np.stack(list(map(np.stack, d))) for d in frames["observation.scene_flow.displacements"]]
@@ -1170,4 +1171,4 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(tmp_path):
     zero_mm = 1000 * (np.linalg.norm(disp, axis=-1) * valid).sum() / valid.sum()
     assert row["zero_flow_epe_mm"] == pytest.approx(zero_mm, rel=1e-4)
     assert row["frames"] == len(frames)
-    assert "| 3dfdp_cpu |" in (results / "README.md").read_text()
+    assert "| 3dfdp_cpu |" in (smoke_bench.results / "README.md").read_text()

@@ -80,8 +80,9 @@ def edit(*args: str) -> str:
     return run_cli(["lerobot-edit-dataset", *args], timeout=600).stdout
 
 
-def edit_in_one_process(calls: list[list[str]]) -> None:
-    """Several `lerobot-edit-dataset` calls through its own ``main`` in one interpreter (one LeRobot import)."""
+def edit_in_one_process(calls: list[list[str]]) -> str:
+    """Several `lerobot-edit-dataset` calls through its own ``main`` in one interpreter (one LeRobot import);
+    returns their stdout."""
     script = textwrap.dedent("""
         import json, sys
         from lerobot.scripts.lerobot_edit_dataset import main
@@ -97,6 +98,7 @@ def edit_in_one_process(calls: list[list[str]]) -> None:
         env=dict(os.environ),
     )
     assert proc.returncode == 0, proc.stderr[-6000:]
+    return proc.stdout
 
 
 def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tmp_path):
@@ -121,7 +123,7 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
     shutil.copytree(src, tasks_copy)
     # merge: two recordings of different lengths (2 episodes and 1) and tasks, what a multitask protocol merges;
     # upstream `datasets` concatenated their 3D columns only when the files had the same number of frames
-    edit_in_one_process(
+    out = edit_in_one_process(
         [
             [
                 *ds,
@@ -155,8 +157,10 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
                 f"--new_root={tmp_path / 'stats'}",
                 "--operation.type=recompute_stats",
             ],
+            [*ds, "--operation.type=info", "--operation.show_features=true"],
         ]
     )
+    assert "Total episode: 2" in out and '"observation.scene_flow.displacements"' in out
 
     for name, ep in (("a", 0), ("b", 1)):
         part = episode(source, ep)
@@ -198,9 +202,6 @@ def test_every_edit_dataset_operation_keeps_the_3d_columns(metaworld_dataset, tm
         cloud.max(axis=0),
         rtol=1e-6,
     )
-
-    out = edit(*ds, "--operation.type=info", "--operation.show_features=true")
-    assert "Total episode: 2" in out and '"observation.scene_flow.displacements"' in out
 
 
 def test_the_fix_is_on_at_interpreter_start_and_has_an_off_switch():

@@ -26,34 +26,30 @@ def test_viz_writes_rrd_and_png(metaworld_dataset, tmp_path):
         assert "/world/point_cloud" in str(recording.schema())
 
 
-def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path):
-    proc = run_cli(
-        [
-            "flowpolicies-viz",
-            "--repo_id=local/mw_test",
-            f"--root={metaworld_dataset}",
-            "--episode=7",
-            f"--output_dir={tmp_path}",
-        ],
-        check=False,
-        timeout=600,
-    )
-    assert proc.returncode != 0
-    assert "episode 7 does not exist: local/mw_test has episodes 0..1" in proc.stderr
+def test_viz_rejects_missing_episode(metaworld_dataset, tmp_path, monkeypatch):
+    from lerobot_flowpolicies.tools.viz import main
+
+    argv = [
+        "--repo_id=local/mw_test",
+        f"--root={metaworld_dataset}",
+        "--episode=7",
+        f"--output_dir={tmp_path}",
+    ]
+    monkeypatch.setattr("sys.argv", ["flowpolicies-viz", *argv])  # the console script's main, in process
+    with pytest.raises(ValueError, match=r"episode 7 does not exist: local/mw_test has episodes 0\.\.1"):
+        main()
 
 
-def test_viz_says_no_dataset_is_there(tmp_path):
+def test_viz_says_no_dataset_is_there(tmp_path, monkeypatch):
     """A --root without a dataset is named as such (LeRobot would fall back to the Hub, offline)."""
-    from lerobot_flowpolicies.tools.viz import check_local_dataset
+    from lerobot_flowpolicies.tools.viz import check_local_dataset, main
 
     missing = tmp_path / "no_such_dataset"
-    proc = run_cli(
-        ["flowpolicies-viz", "--repo_id=local/x", f"--root={missing}", f"--output_dir={tmp_path}"],
-        check=False,
-        timeout=600,
-    )
-    assert proc.returncode != 0
-    assert f"--root={missing}: no such folder" in proc.stderr and "offline" not in proc.stderr.lower()
+    argv = ["--repo_id=local/x", f"--root={missing}", f"--output_dir={tmp_path}"]
+    monkeypatch.setattr("sys.argv", ["flowpolicies-viz", *argv])
+    with pytest.raises(FileNotFoundError) as err:
+        main()
+    assert f"--root={missing}: no such folder" in str(err.value) and "offline" not in str(err.value).lower()
     with pytest.raises(
         FileNotFoundError, match=f"--root={tmp_path} is not a LeRobot dataset: .*info.json does not exist"
     ):

@@ -17,7 +17,7 @@ ALOHA_SMALL = [
 
 
 @pytest.mark.slow
-def test_record_train_act_and_eval_aloha_3d(tmp_path):
+def test_record_train_act_and_eval_aloha_3d(tmp_path, monkeypatch):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "aloha_joint"
@@ -39,17 +39,11 @@ def test_record_train_act_and_eval_aloha_3d(tmp_path):
     moving = max(float(ds[i][keys.FLOW_DISPLACEMENTS].abs().sum()) for i in range(100, len(ds), 40))
     assert moving > 0
     viz = tmp_path / "viz"  # the viewer handles the bimanual recording (two ee poses, carried-cube flow)
-    run_cli(
-        [
-            "flowpolicies-viz",
-            "--repo_id=local/aloha_joint",
-            f"--root={root}",
-            "--episode=0",
-            "--snapshot_frame=150",
-            f"--output_dir={viz}",
-        ],
-        timeout=600,
-    )
+    from lerobot_flowpolicies.tools.viz import main as viz_main
+
+    viz_args = ["--repo_id=local/aloha_joint", f"--root={root}", "--episode=0", "--snapshot_frame=150"]
+    monkeypatch.setattr("sys.argv", ["flowpolicies-viz", *viz_args, f"--output_dir={viz}"])
+    viz_main()  # the console script's main, in process (one LeRobot import fewer)
     assert (viz / "episode_0.rrd").stat().st_size > 10_000
     assert (viz / "episode_0_frame_150.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     features = json.dumps(

@@ -746,7 +746,9 @@ def test_cpu_presets_are_valid_config_overrides(name):
 def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, tmp_path):
     from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode
 
-    ckpt = tiny_training("3dfdp").checkpoint  # lerobot-train, 2 steps (shared with the Hub round trip)
+    ckpt = tiny_training(
+        "3dfdp"
+    ).checkpoint  # lerobot-train, 4 steps (shared with the Hub round trip and the resume tests)
     assert (ckpt / "model.safetensors").is_file()
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "3dfdp" and sorted(cfg["input_features"]) == [OBS_POINT_CLOUD, OBS_STATE]

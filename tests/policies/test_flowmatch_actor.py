@@ -1003,7 +1003,9 @@ def test_lerobot_train_eval_and_reload_on_recorded_metaworld(metaworld_dataset, 
 
     from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode
 
-    ckpt = tiny_training("3dfa").checkpoint  # lerobot-train, 2 steps (shared with the Hub round trip)
+    ckpt = tiny_training(
+        "3dfa"
+    ).checkpoint  # lerobot-train, 4 steps (shared with the Hub round trip and the resume tests)
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "3dfa"
     assert (

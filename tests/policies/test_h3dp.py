@@ -626,7 +626,9 @@ def test_presets_are_valid_h3dp_configs(name, variant):
 def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, tmp_path):
     from tests.conftest import METAWORLD_TEST_ENV_ARGS, eval_one_episode
 
-    ckpt = tiny_training("h3dp").checkpoint  # lerobot-train, 2 steps (shared with the Hub round trip)
+    ckpt = tiny_training(
+        "h3dp"
+    ).checkpoint  # lerobot-train, 4 steps (shared with the Hub round trip and the resume tests)
     assert (ckpt / "model.safetensors").is_file()
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "h3dp" and cfg["camera"] == CAM
@@ -695,4 +697,4 @@ def test_record_train_eval_reload_end_to_end(metaworld_dataset, tiny_training, t
         weights="online",
     )
     assert online["weights"] == "online" and online["action_l1"]["zero"] == res["action_l1"]["zero"]
-    assert online["action_l1"]["hierarchical"] != res["action_l1"]["hierarchical"]  # 2 steps: EMA != online
+    assert online["action_l1"]["hierarchical"] != res["action_l1"]["hierarchical"]  # 4 steps: EMA != online

@@ -8,6 +8,7 @@ methods are the network boundary: here they are patched so that every upload is 
 same allow/ignore filtering the Hub client applies, into `<capture_dir>/<repo_id>/` (later commits
 add to earlier ones, as on the Hub), each commit is appended to `<capture_dir>/commits.jsonl`, and
 each returns the kind of object the real call returns. The train entry point itself is unchanged.
+With `FLOWPOLICIES_STEP_LOG` set, every step is also recorded as `record_train.py` does.
 
     python -m tests.production.hub_capture CAPTURE_DIR --policy.type=3dfdp --policy.push_to_hub=true ...
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -85,6 +87,10 @@ def install(capture_dir: Path) -> None:
 def main() -> None:
     capture_dir, train_args = Path(sys.argv[1]), sys.argv[2:]
     install(capture_dir)
+    if os.environ.get("FLOWPOLICIES_STEP_LOG"):  # the resume tests read this run's steps as well
+        from tests.production.record_train import install_step_recorder
+
+        install_step_recorder()
     # what the console script would see, so the model card records the command as users type it
     sys.argv = [str(Path(sys.executable).parent / "lerobot-train"), *train_args]
     from lerobot.scripts.lerobot_train import main as train_main

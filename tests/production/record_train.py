@@ -33,7 +33,8 @@ def state_hash(module) -> str:
     return h.hexdigest()
 
 
-def main() -> None:
+def install_step_recorder() -> None:
+    """Wrap `update_policy` so each step appends its record to `$FLOWPOLICIES_STEP_LOG.rank<R>.jsonl`."""
     from lerobot.scripts import lerobot_train
 
     log_base = os.environ["FLOWPOLICIES_STEP_LOG"]
@@ -54,6 +55,12 @@ def main() -> None:
         return out
 
     lerobot_train.update_policy = recording_update_policy
+
+
+def main() -> None:
+    from lerobot.scripts import lerobot_train
+
+    install_step_recorder()
     lerobot_train.main()
 
 

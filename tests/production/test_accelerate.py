@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 import lerobot_flowpolicies  # noqa: F401  (registers the policies)
-from tests.conftest import run_cli
+from tests.conftest import free_port, run_cli
 from tests.production.record_train import read_step_log, state_hash, train_args
 
 RECORDER = Path(__file__).with_name("record_train.py")
@@ -34,6 +34,13 @@ LAUNCH = [
     "--dynamo_backend",
     "no",
 ]
+
+
+def launch() -> list[str]:
+    """The launcher with a rendezvous port of its own (torchrun's default 29500 may be taken)."""
+    return [*LAUNCH, "--main_process_port", str(free_port())]
+
+
 # h3dp: codes fall dead after one step (use EMA 0.1 * 1 + 0.9 * count < 0.5), so the restart runs under DDP
 H3DP_RESTARTS = ["--policy.dead_code_decay=0.1", "--policy.dead_code_threshold=0.5"]
 
@@ -53,25 +60,40 @@ def test_every_trainable_parameter_gets_a_gradient_from_the_3dfa_backbone():
         assert not unused, (stages, stride, unused)
 
 
+@pytest.fixture(scope="module")
+def ddp_runs(metaworld_dataset, tmp_path_factory):
+    """policy type -> (output dir, launcher output, per-rank step logs) of one 2-process run. h3dp's runs 4
+    steps checkpointed at 2 and 4, so the resume test below continues it instead of training its own."""
+    cache: dict[str, tuple] = {}
+
+    def get(policy_type: str):
+        if policy_type not in cache:
+            root = tmp_path_factory.mktemp(f"ddp_{policy_type}")
+            out, log = root / "train", root / "steps"
+            steps = 4 if policy_type == "h3dp" else 2
+            args = train_args(policy_type, metaworld_dataset, out, steps=steps, save_freq=2)
+            if policy_type == "h3dp":
+                args += H3DP_RESTARTS
+            proc = run_cli(
+                [*launch(), str(RECORDER), *args], timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(log)}
+            )
+            cache[policy_type] = (out, proc.stdout + proc.stderr, [read_step_log(log, r) for r in (0, 1)])
+        return cache[policy_type]
+
+    return get
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", ["3dfdp", "3dfa", "h3dp"])
-def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(
-    policy_type, metaworld_dataset, tmp_path
-):
+def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(policy_type, ddp_runs):
     from lerobot.policies.factory import get_policy_class
 
-    out, log = tmp_path / "train", tmp_path / "steps"
-    args = train_args(policy_type, metaworld_dataset, out, steps=2, save_freq=2)
-    if policy_type == "h3dp":
-        args += H3DP_RESTARTS
-    proc = run_cli([*LAUNCH, str(RECORDER), *args], timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(log)})
-    text = proc.stdout + proc.stderr
+    out, text, ranks = ddp_runs(policy_type)
     assert "Effective batch size: 2 x 2 = 4" in text
-
-    ranks = [read_step_log(log, rank) for rank in (0, 1)]
-    assert sorted(ranks[0]) == sorted(ranks[1]) == [1, 2]
+    steps = sorted(ranks[0])
+    assert steps == sorted(ranks[1]) == list(range(1, len(steps) + 1)) and len(steps) >= 2
     assert ranks[0][1]["loss"] != ranks[1][1]["loss"]  # each rank trained on its own shard
-    for step in (1, 2):
+    for step in steps:
         assert ranks[0][step]["state_sha256"] == ranks[1][step]["state_sha256"], (
             f"ranks diverged at step {step}"
         )
@@ -82,20 +104,18 @@ def test_two_process_cpu_ddp_trains_in_sync_and_saves_a_loadable_checkpoint(
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file()
     policy = get_policy_class(policy_type).from_pretrained(ckpt)
-    assert state_hash(policy) == ranks[0][2]["state_sha256"]
+    assert state_hash(policy) == ranks[0][steps[-1]]["state_sha256"]
 
 
 @pytest.mark.slow
-def test_two_process_resume_continues_the_uninterrupted_ddp_run_exactly(metaworld_dataset, tmp_path):
+def test_two_process_resume_continues_the_uninterrupted_ddp_run_exactly(ddp_runs, tmp_path):
     """h3dp (the policy with rank-synchronized state): 4 DDP steps vs. DDP steps 3-4 resumed from step 2."""
-    straight_out, straight_log = tmp_path / "straight", tmp_path / "straight_steps"
-    args = train_args("h3dp", metaworld_dataset, straight_out, steps=4, save_freq=2) + H3DP_RESTARTS
-    run_cli([*LAUNCH, str(RECORDER), *args], timeout=600, env={"FLOWPOLICIES_STEP_LOG": str(straight_log)})
+    straight_out, _, straight_ranks = ddp_runs("h3dp")
     config = straight_out / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
     resumed_log = tmp_path / "resumed_steps"
     run_cli(
         [
-            *LAUNCH,
+            *launch(),
             str(RECORDER),
             f"--config_path={config}",
             "--resume=true",
@@ -105,7 +125,7 @@ def test_two_process_resume_continues_the_uninterrupted_ddp_run_exactly(metaworl
         env={"FLOWPOLICIES_STEP_LOG": str(resumed_log)},
     )
     for rank in (0, 1):
-        straight, resumed = read_step_log(straight_log, rank), read_step_log(resumed_log, rank)
+        straight, resumed = straight_ranks[rank], read_step_log(resumed_log, rank)
         assert sorted(resumed) == [3, 4]
         for step in (3, 4):
             assert resumed[step]["loss"] == pytest.approx(straight[step]["loss"], rel=1e-6, abs=0), (

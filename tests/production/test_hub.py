@@ -57,7 +57,7 @@ def test_push_to_hub_round_trip(policy_type, metaworld_dataset, tiny_training):
     from lerobot.policies.factory import make_pre_post_processors
 
     policy_cls = POLICY_CLASSES[policy_type]
-    run = tiny_training(policy_type)  # lerobot-train --policy.push_to_hub=true, 2 steps
+    run = tiny_training(policy_type)  # lerobot-train --policy.push_to_hub=true, 4 steps
     repo_id, capture, train_args = run.repo_id, run.capture, run.train_args
 
     # what was sent: three commits (policy, preprocessor, postprocessor) into one repo

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import pickle  # nosec: LeRobot's wire format
-import socket
 import statistics
 import subprocess
 import time
@@ -37,7 +36,7 @@ from lerobot_flowpolicies.integration import keys
 from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
 from lerobot_flowpolicies.policies.flowmatch_actor.modeling_flowmatch_actor import FlowMatchActor3DPolicy
 from lerobot_flowpolicies.policies.h3dp.modeling_h3dp import H3DPPolicy
-from tests.conftest import BIN, REPO
+from tests.conftest import BIN, REPO, free_port
 from tests.policies import test_flow_diffusion as fdp_t
 from tests.policies import test_flowmatch_actor as fa_t
 from tests.policies import test_h3dp as h3_t
@@ -60,16 +59,10 @@ EE_HORIZON, EE_STEPS, ENSEMBLE_COEFF = 8, 2, 0.1  # the temporal-ensembling test
 # ---------------------------------------------------------------------------------------------
 # the server, a client, a robot
 # ---------------------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _launch_server(workdir: Path, *flags: str) -> SimpleNamespace:
     """flowpolicies-policy-server on a free loopback port (it imports for a while: see _wait_ready)."""
     workdir.mkdir(parents=True, exist_ok=True)  # LeRobot's server writes logs/ into its working dir
-    port = _free_port()
+    port = free_port()
     log = open(workdir / "server.log", "w")  # noqa: SIM115  (closed in _stop_server)
     proc = subprocess.Popen(
         [

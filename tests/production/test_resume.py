@@ -24,7 +24,7 @@ from lerobot_flowpolicies.integration.keys import (
     intrinsics_key,
 )
 from tests.conftest import run_cli
-from tests.production.record_train import read_step_log, train_args
+from tests.production.record_train import read_step_log
 
 RECORDER = Path(__file__).with_name("record_train.py")
 POLICIES = ["3dfdp", "3dfa", "h3dp"]
@@ -154,34 +154,18 @@ def test_3dfdp_metric_inputs_stay_metric_in_the_normalizer_lerobot_rebuilds_on_r
 # ---------------------------------------------------------------------------------------------
 # slow: the real lerobot-train, interrupted and resumed
 # ---------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def straight_runs(metaworld_dataset, tmp_path_factory):
-    """policy type -> (output dir, step log) of an uninterrupted 4-step run checkpointed at steps 2 and 4."""
-    cache: dict[str, tuple[Path, dict[int, dict]]] = {}
-
-    def get(policy_type: str):
-        if policy_type not in cache:
-            root = tmp_path_factory.mktemp(f"straight_{policy_type}")
-            out = root / "train"
-            log = recorded_train(
-                train_args(policy_type, metaworld_dataset, out, steps=4, save_freq=2), root / "steps"
-            )
-            assert sorted(log) == [1, 2, 3, 4]
-            cache[policy_type] = (out, log)
-        return cache[policy_type]
-
-    return get
-
-
 def resume_args(straight_dir: Path, out: Path) -> list[str]:
     config = straight_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    return [f"--config_path={config}", "--resume=true", f"--output_dir={out}"]
+    # the straight run pushed to a captured Hub (tiny_training); the resumed one only trains
+    return [f"--config_path={config}", "--resume=true", f"--output_dir={out}", "--policy.push_to_hub=false"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", POLICIES)
-def test_resumed_run_continues_the_uninterrupted_run_exactly(policy_type, straight_runs, tmp_path):
-    straight_dir, straight = straight_runs(policy_type)
+def test_resumed_run_continues_the_uninterrupted_run_exactly(policy_type, tiny_training, tmp_path):
+    """The session's 4-step run (tiny_training, checkpointed at 2 and 4) against steps 3-4 resumed from 2."""
+    run = tiny_training(policy_type)
+    straight_dir, straight = run.output_dir, run.steps
     resumed = recorded_train(resume_args(straight_dir, tmp_path / "resumed"), tmp_path / "steps")
     assert sorted(resumed) == [3, 4]
     for step in (3, 4):
@@ -197,9 +181,10 @@ def test_resumed_run_continues_the_uninterrupted_run_exactly(policy_type, straig
 
 
 @pytest.mark.slow
-def test_without_the_rng_fix_the_resumed_run_drifts(straight_runs, tmp_path):
+def test_without_the_rng_fix_the_resumed_run_drifts(tiny_training, tmp_path):
     """Shows the patch is what makes resume exact (if LeRobot fixes this upstream, drop the patch)."""
-    straight_dir, straight = straight_runs("h3dp")
+    run = tiny_training("h3dp")
+    straight_dir, straight = run.output_dir, run.steps
     resumed = recorded_train(
         resume_args(straight_dir, tmp_path / "resumed"),
         tmp_path / "steps",
