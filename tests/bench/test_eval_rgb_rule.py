@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from lerobot_flowpolicies.bench.configs import RunConfig
 from lerobot_flowpolicies.bench.runner import Bench, checkpoint_reads_rgb, is_rgb_feature, plan_runs
+from tests.bench.test_harness import _cfg as harness_cfg
 
 
 def _feature(kind: str, *shape: int) -> dict:
@@ -108,18 +108,7 @@ def test_depth_keys_are_not_rgb():
 
 
 def _bench(tmp_path, **kw) -> Bench:
-    cfg = RunConfig(
-        name="t",
-        policies=["3dfdp_cpu"],
-        tasks=["drawer-open-v3"],
-        n_demos=2,
-        train_steps=5,
-        n_eval_episodes=2,
-        work_dir=tmp_path / "work",
-        results_dir=tmp_path / "results",
-        report=False,
-        **kw,
-    )
+    cfg = harness_cfg(tmp_path, policies=["3dfdp_cpu"], tasks=["drawer-open-v3"], **kw)
     return Bench(cfg, show_progress=False)
 
 

@@ -12,6 +12,7 @@ import lerobot_flowpolicies  # noqa: F401  (registers 3dfdp and the envs)
 from lerobot_flowpolicies.envs.cameras import CameraRig, depth_preview
 from lerobot_flowpolicies.envs.configs import Aloha3DEnvConfig, MetaWorld3DEnvConfig
 from lerobot_flowpolicies.integration.keys import FLOW_QUERY_POINTS, OBS_STATE, rgb_key
+from tests.policies.test_flow_diffusion import small_config
 
 SMALL = dict(task="drawer-open-v3", image_height=64, image_width=64, num_points=256)
 ACTIONS = [np.array([0.3, -0.2, 0.1, 0.5], np.float32), np.array([-0.4, 0.5, -0.2, -1.0], np.float32)]
@@ -120,39 +121,20 @@ def test_render_without_rgb_shows_the_observed_depth_without_a_render_pass(monke
 
 def _tiny_3dfdp(env_cfg: MetaWorld3DEnvConfig):
     """A small 3dfdp (as tests/policies/test_flow_diffusion.py builds one) on the features an env gives."""
-    from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import (
-        FlowDiffusion3DConfig,
-    )
     from lerobot_flowpolicies.policies.flow_diffusion.modeling_flow_diffusion import FlowDiffusion3DPolicy
     from lerobot_flowpolicies.policies.flow_diffusion.processor_flow_diffusion import (
         make_3dfdp_pre_post_processors,
     )
 
     features = env_to_policy_features(env_cfg)
-    cfg = FlowDiffusion3DConfig(
-        device="cpu",
+    cfg = small_config(  # tests/policies/test_flow_diffusion.py's tiny 3dfdp on this env's features
         input_features={
             **{k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
             FLOW_QUERY_POINTS: PolicyFeature(FeatureType.STATE, (10, 3)),
         },
         output_features={"action": features["action"]},
         num_query_points=10,
-        query_knn=4,
-        query_feature_dim=32,
-        pointnet_hidden_dims=(16, 32, 64),
-        encoder_output_dim=16,
-        state_mlp_dims=(16, 16),
-        flow_transformer_dim=32,
-        flow_transformer_layers=1,
-        flow_transformer_heads=4,
-        plan_conv_channels=(16, 16),
-        down_dims=(32, 64),
-        diffusion_step_embed_dim=16,
-        n_groups=4,
-        num_inference_steps=3,
         n_action_steps=4,
-        push_to_hub=False,
-        prediction_type="sample",
     )
     assert cfg.use_point_cloud_rgb is False  # the paper's default: xyz only
     torch.manual_seed(0)
