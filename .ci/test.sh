@@ -9,5 +9,9 @@ source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
 # recordings and trainings are made once. Arguments replace the default `tests`, e.g. one file.
 # One math thread per worker: two workers with a thread pool each would oversubscribe the cores.
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
-[ $# -gt 0 ] || set -- tests
-exec .venv/bin/python -m pytest -p no:cacheprovider -q -rs -n auto --dist loadgroup "$@"
+PYTEST=(.venv/bin/python -m pytest -p no:cacheprovider -q -rs)
+[ $# -eq 0 ] || exec "${PYTEST[@]}" -n auto --dist loadgroup "$@"
+# The two-process DDP tests run alone after the rest: beside another worker's tests a DDP launch has hung
+# twice in four runs (one rank gone, the other waiting in its first collective).
+"${PYTEST[@]}" -n auto --dist loadgroup tests --ignore=tests/production/test_accelerate.py
+exec "${PYTEST[@]}" tests/production/test_accelerate.py
