@@ -194,12 +194,8 @@ OBSERVE_RGB_FLAG = "--env.observe_rgb"
 
 def is_rgb_feature(key: str) -> bool:
     """An RGB image input (``keys.rgb_key``); a depth image shares its prefix (``keys.depth_key``) and is not."""
-    prefix = keys.rgb_key("")
-    if key == _OBS_IMAGE:
-        return True
-    if not key.startswith(prefix):
-        return False
-    return key != keys.depth_key(key[len(prefix) :].removesuffix("_depth"))
+    depth_suffix = keys.depth_key("").removeprefix(keys.rgb_key(""))
+    return key == _OBS_IMAGE or (key.startswith(keys.rgb_key("")) and not key.endswith(depth_suffix))
 
 
 def checkpoint_reads_rgb(config: dict) -> bool:
@@ -209,7 +205,7 @@ def checkpoint_reads_rgb(config: dict) -> bool:
     features = config.get("input_features") or {}
     if not features:
         return True
-    return any(is_rgb_feature(k) for k in features) or bool(config.get("use_point_cloud_rgb") or False)
+    return any(is_rgb_feature(k) for k in features) or bool(config.get("use_point_cloud_rgb"))
 
 
 def _env_has_option(env_type: str, option: str) -> bool:

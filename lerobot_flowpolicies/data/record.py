@@ -80,6 +80,11 @@ class RecordConfig:
         if self.num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
         ExecutionNoise.check(self.action_noise_std, self.action_noise_correlation)
+        if not getattr(self.env, "observe_rgb", True):
+            raise ValueError(
+                "env.observe_rgb: a recording stores every camera's RGB (observation.images.<camera>), "
+                "expected true, got false; --env.observe_rgb=false is for evaluating policies that read no RGB"
+            )
         if self.flow_query_points not in FLOW_QUERY_POINTS_MODES:
             raise ValueError(
                 f"flow_query_points must be one of {FLOW_QUERY_POINTS_MODES}, got {self.flow_query_points!r}"

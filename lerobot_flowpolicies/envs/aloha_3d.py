@@ -29,8 +29,7 @@ from gymnasium import spaces  # noqa: E402
 from lerobot_flowpolicies.envs.aloha_tasks import ALOHA_CONTROL_MODES, aloha_task_spec  # noqa: E402
 from lerobot_flowpolicies.envs.cameras import CameraRig, depth_preview  # noqa: E402
 from lerobot_flowpolicies.envs.configs import check_video_frames  # noqa: E402
-from lerobot_flowpolicies.envs.observation import camera_observation  # noqa: E402
-from lerobot_flowpolicies.integration.keys import env_depth_key  # noqa: E402
+from lerobot_flowpolicies.envs.observation import camera_observation, camera_observation_space  # noqa: E402
 from lerobot_flowpolicies.spatial.rotations import canonical_quaternion, parent_pose  # noqa: E402
 
 DT = 0.02  # 50 Hz control, as gym-aloha
@@ -125,23 +124,9 @@ class Aloha3DEnv(gym.Env):
         self.last_point_body_ids: np.ndarray | None = None
         self.last_reward = 0
 
-        h, w = image_height, image_width
-        obs = {
-            # no "pixels" without the RGB pass (observe_rgb=False): see Env3DConfig.observe_rgb
-            **(
-                {"pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras})}
-                if self.observe_rgb
-                else {}
-            ),
-            "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
-            "point_cloud": spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32),
-            "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
-        }
-        for c in self.cameras:
-            obs[env_depth_key(c)] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
-            obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
-            obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
-        self.observation_space = spaces.Dict(obs)
+        self.observation_space = camera_observation_space(
+            self.cameras, image_height, image_width, num_points, STATE_DIM, EE_POSE_DIM, self.observe_rgb
+        )
         if control == "joint":
             # gym-aloha declares Box(-1, 1); these are the true actuator ranges (grippers normalized).
             lo = np.array([-3.14158, -1.85005, -1.76278, -3.14158, -1.8675, -3.14158, 0.0] * 2, np.float32)

@@ -14,9 +14,8 @@ from gymnasium import spaces
 
 from lerobot_flowpolicies.envs.cameras import CameraRig, depth_preview
 from lerobot_flowpolicies.envs.configs import check_video_frames
-from lerobot_flowpolicies.envs.observation import camera_observation
+from lerobot_flowpolicies.envs.observation import camera_observation, camera_observation_space
 from lerobot_flowpolicies.envs.tasks import metaworld_task_tables
-from lerobot_flowpolicies.integration.keys import env_depth_key
 
 # DP3 / LeRobot move `corner2` to this position so the workspace fills the view.
 DP3_CORNER2_POS = (0.75, 0.075, 0.7)
@@ -76,23 +75,9 @@ class MetaWorld3DEnv(gym.Env):
         self.last_frames = None
         self.last_point_body_ids: np.ndarray | None = None
 
-        h, w = image_height, image_width
-        obs = {
-            # no "pixels" without the RGB pass (observe_rgb=False): see Env3DConfig.observe_rgb
-            **(
-                {"pixels": spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras})}
-                if self.observe_rgb
-                else {}
-            ),
-            "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
-            "point_cloud": spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32),
-            "ee_pose": spaces.Box(-np.inf, np.inf, (EE_POSE_DIM,), np.float32),
-        }
-        for c in self.cameras:
-            obs[env_depth_key(c)] = spaces.Box(0, np.inf, (h, w, 1), np.float32)
-            obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
-            obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
-        self.observation_space = spaces.Dict(obs)
+        self.observation_space = camera_observation_space(
+            self.cameras, image_height, image_width, num_points, STATE_DIM, EE_POSE_DIM, self.observe_rgb
+        )
         self.action_space = spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
 
     # -- MuJoCo access -----------------------------------------------------------------------

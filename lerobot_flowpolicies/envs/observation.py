@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from gymnasium import spaces
 
 from lerobot_flowpolicies.envs.cameras import CameraFrame
 from lerobot_flowpolicies.integration.keys import env_depth_key
@@ -61,3 +62,27 @@ def camera_observation(
         obs[f"intrinsics.{c}"] = frames[c].intrinsics
         obs[f"extrinsics.{c}"] = frames[c].extrinsics
     return obs, body_ids
+
+
+def camera_observation_space(
+    cameras: tuple[str, ...],
+    height: int,
+    width: int,
+    num_points: int,
+    state_dim: int,
+    ee_pose_dim: int,
+    rgb: bool = True,
+) -> spaces.Dict:
+    """The gym space of :func:`camera_observation`'s dict plus the env's ``agent_pos`` and ``ee_pose``;
+    no "pixels" without the RGB pass (``rgb=False``), as in the dict itself."""
+    obs = {}
+    if rgb:
+        obs["pixels"] = spaces.Dict({c: spaces.Box(0, 255, (height, width, 3), np.uint8) for c in cameras})
+    obs["agent_pos"] = spaces.Box(-np.inf, np.inf, (state_dim,), np.float64)
+    obs["point_cloud"] = spaces.Box(-np.inf, np.inf, (num_points, 6), np.float32)
+    obs["ee_pose"] = spaces.Box(-np.inf, np.inf, (ee_pose_dim,), np.float32)
+    for c in cameras:
+        obs[env_depth_key(c)] = spaces.Box(0, np.inf, (height, width, 1), np.float32)
+        obs[f"intrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (3, 3), np.float32)
+        obs[f"extrinsics.{c}"] = spaces.Box(-np.inf, np.inf, (4, 4), np.float32)
+    return spaces.Dict(obs)

@@ -126,6 +126,10 @@ def test_action_noise_needs_absolute_ee_positions_and_fails_before_writing(tmp_p
 
     with pytest.raises(ValueError, match="action_noise_std must be >= 0 metres, got -0.01"):
         RecordConfig(action_noise_std=-0.01)
+    with pytest.raises(
+        ValueError, match="env.observe_rgb: a recording stores every camera's RGB.*expected true, got false"
+    ):
+        RecordConfig(env=MetaWorld3DEnvConfig(task="reach-v3", observe_rgb=False))
     cfg = RecordConfig(env=MetaWorld3DEnvConfig(task="reach-v3"), num_episodes=1, action_noise_std=0.01)
     cfg.dataset.root = str(tmp_path / "ds")
     with pytest.raises(
