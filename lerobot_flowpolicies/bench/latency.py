@@ -150,7 +150,7 @@ def build_policy_config(preset: PolicyPreset, dataset_features: dict, device: st
     import draccus
     from lerobot.configs.policies import PreTrainedConfig
 
-    args = [a.replace("--policy.", "--", 1) for a in preset.policy_args()]
+    args = [a.replace("--policy.", "--", 1) for a in (*preset.policy_args(), *preset.inference_args())]
     args += [f"--device={device}", "--push_to_hub=false"]
     if preset.input_keys:
         feats = select_input_features(dataset_features, preset.input_keys, preset.exclude_input_keys)

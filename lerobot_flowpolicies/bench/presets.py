@@ -13,7 +13,9 @@ Preset file format (flat JSON object; documented in configs/README.md):
   on a copy without the other columns, which LeRobot would otherwise decode for every sample),
   ``extends`` (the name of another preset in the same folder: its keys are the starting point, this
   file's keys override them, ``train`` merged key by key; an ablation then lists only what it
-  changes), and any key starting with ``_`` (comments).
+  changes), ``inference`` (``--policy.<field>`` overrides given to lerobot-eval only, such as fewer
+  sampling steps: a preset that changes nothing else of its ``extends`` parent is evaluated on the
+  parent's training instead of training a copy of it), and any key starting with ``_`` (comments).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ RESERVED_KEYS = {
     "exclude_input_keys",
     "dataset_keys",
     "extends",
+    "inference",
 }
 
 
@@ -55,9 +58,30 @@ class PolicyPreset:
     exclude_input_keys: list[str] = field(default_factory=list)
     dataset_keys: list[str] | None = None
     path: Path | None = None
+    # lerobot-eval only (the preset's ``inference`` key); the training is the one named by train_label
+    inference_overrides: dict = field(default_factory=dict)
+    # whose training this preset evaluates: its own label, or the parent's for an inference-only variant
+    train_label: str = ""
+
+    def __post_init__(self):
+        self.train_label = self.train_label or self.label
 
     def policy_args(self) -> list[str]:
         return [f"--policy.{k}={cli_value(v)}" for k, v in self.policy_overrides.items()]
+
+    def inference_args(self) -> list[str]:
+        return [f"--policy.{k}={cli_value(v)}" for k, v in self.inference_overrides.items()]
+
+    def training_fields(self) -> tuple:
+        """What lerobot-train is given: two presets equal here train the same policy."""
+        return (
+            self.policy_type,
+            self.policy_overrides,
+            self.train_overrides,
+            self.input_keys,
+            self.exclude_input_keys,
+            self.dataset_keys,
+        )
 
 
 def cli_value(value) -> str:
@@ -115,8 +139,14 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
         raise ValueError(
             f"policy preset {path}: 'dataset_keys' must be a non-empty list of glob patterns, found {dataset_keys!r}"
         )
+    inference = raw.get("inference", {}) or {}
+    if not isinstance(inference, dict):
+        raise ValueError(
+            f"policy preset {path}: 'inference' must be an object of lerobot-eval --policy overrides, "
+            f"found {inference!r}"
+        )
     overrides = {k: v for k, v in raw.items() if k not in RESERVED_KEYS and not k.startswith("_")}
-    return PolicyPreset(
+    preset = PolicyPreset(
         spec=spec or str(path),
         policy_type=str(policy_type),
         label=Path(path).stem,
@@ -128,7 +158,13 @@ def load_preset_file(path: Path, spec: str | None = None) -> PolicyPreset:
         exclude_input_keys=list(raw.get("exclude_input_keys", []) or []),
         dataset_keys=dataset_keys,
         path=Path(path),
+        inference_overrides=dict(inference),
     )
+    if inference and raw.get("extends"):
+        parent = load_preset_file(Path(path).parent / f"{raw['extends']}.json")
+        if parent.training_fields() == preset.training_fields():
+            preset.train_label = parent.train_label
+    return preset
 
 
 def select_input_features(dataset_features: dict, include: list[str], exclude: list[str]) -> dict:

@@ -65,11 +65,14 @@ class RunSpec:
         return "__".join(safe_name(x) for x in parts)
 
     def train_id(self, protocol: str) -> str:
-        """The training's folder name: the run's own, or one per (preset, task set, seed) when multitask."""
-        if not self.train_tasks:
-            return self.run_id(protocol)
-        tasks = f"multitask{len(self.train_tasks)}-{_digest(list(self.train_tasks))}"
-        parts = (protocol, self.preset.label, self.env, tasks, f"seed{self.seed}")
+        """The training's folder name: the run's own, or one per (preset, task set, seed) when multitask; an
+        inference-only preset (``PolicyPreset.train_label``) names its parent's."""
+        tasks = (
+            f"multitask{len(self.train_tasks)}-{_digest(list(self.train_tasks))}"
+            if self.train_tasks
+            else self.task
+        )
+        parts = (protocol, self.preset.train_label, self.env, tasks, f"seed{self.seed}")
         return "__".join(safe_name(x) for x in parts)
 
 
@@ -534,7 +537,7 @@ class Bench:
 
     def fixed_steps(self, run: RunSpec) -> int | None:
         """The protocol's fixed step count for this preset (``policy_train_steps``), if it lists one."""
-        steps = self.cfg.policy_train_steps.get(run.preset.label)
+        steps = self.cfg.policy_train_steps.get(run.preset.train_label)  # an inference variant: its parent's
         return None if steps is None else int(steps)
 
     def wall_budget(self, run: RunSpec) -> float | None:
@@ -777,6 +780,7 @@ class Bench:
         return [
             executable("lerobot-eval"),
             f"--policy.path={checkpoint}",
+            *run.preset.inference_args(),
             f"--policy.device={self.cfg.device}",
             f"--env.type={run.env}",
             f"--env.task={run.task}",
@@ -834,6 +838,11 @@ class Bench:
             # only when listed, so adding a fixed count for one preset leaves the others' rows current
             **({"fixed_steps": self.fixed_steps(run)} if self.fixed_steps(run) is not None else {}),
             **({"train_tasks": list(run.train_tasks)} if run.train_tasks else {}),
+            **(
+                {"inference_overrides": run.preset.inference_overrides}
+                if run.preset.inference_overrides
+                else {}
+            ),
         }
 
     def is_done(self, run: RunSpec) -> bool:

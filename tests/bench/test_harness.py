@@ -240,6 +240,48 @@ def test_variant_presets_differ_from_their_base_only_where_they_say():
         assert c.variant is not None and c.train_overrides == b.train_overrides
 
 
+def test_an_inference_only_preset_is_evaluated_on_its_parents_training(tmp_path):
+    """3dfa_cpu_euler2 changes only lerobot-eval's flags: same training folder, steps and command as
+    3dfa_cpu, its own run id, result file and protocol key; a preset that also changes training trains its own."""
+    child, parent = resolve_preset("3dfa_cpu_euler2"), resolve_preset("3dfa_cpu")
+    assert (child.label, child.train_label, parent.train_label) == ("3dfa_cpu_euler2", "3dfa_cpu", "3dfa_cpu")
+    assert child.training_fields() == parent.training_fields() and child.policy_args() == parent.policy_args()
+    assert child.inference_args() == ["--policy.num_inference_steps=2"] and parent.inference_args() == []
+    cfg = _cfg(
+        tmp_path,
+        policies=["3dfa_cpu", "3dfa_cpu_euler2"],
+        tasks=["reach-v3"],
+        policy_train_steps={"3dfa_cpu": 700},
+    )
+    bench = Bench(cfg, show_progress=False)
+    base_run, fast_run = plan_runs(bench.cfg)
+    assert bench.train_run_dir(fast_run) == bench.train_run_dir(base_run)
+    assert bench.train_run_dir(base_run) == bench.work / "runs" / base_run.run_id("t")  # as before the option
+    assert fast_run.run_id("t") != base_run.run_id("t")
+    assert bench.result_path(fast_run) != bench.result_path(base_run)
+    assert bench.fixed_steps(fast_run) == bench.fixed_steps(base_run) == 700
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    fast_cmd = bench.eval_command(fast_run, ckpt, tmp_path / "eval", 2)
+    assert fast_cmd.index("--policy.num_inference_steps=2") == fast_cmd.index(f"--policy.path={ckpt}") + 1
+    assert not any("num_inference_steps" in a for a in bench.eval_command(base_run, ckpt, tmp_path / "e", 2))
+    assert bench.protocol_key(fast_run)["inference_overrides"] == {"num_inference_steps": 2}
+    assert "inference_overrides" not in bench.protocol_key(base_run)
+
+    (tmp_path / "3dfa_x.json").write_text(json.dumps({"horizon": 16}))
+    (tmp_path / "3dfa_y.json").write_text(
+        json.dumps({"extends": "3dfa_x", "inference": {"num_inference_steps": 2}})
+    )
+    (tmp_path / "3dfa_z.json").write_text(
+        json.dumps({"extends": "3dfa_x", "horizon": 8, "inference": {"num_inference_steps": 2}})
+    )
+    assert load_preset_file(tmp_path / "3dfa_y.json").train_label == "3dfa_x"
+    assert load_preset_file(tmp_path / "3dfa_z.json").train_label == "3dfa_z"
+    (tmp_path / "3dfa_bad.json").write_text(json.dumps({"inference": ["--policy.num_inference_steps=2"]}))
+    with pytest.raises(ValueError, match="'inference' must be an object of lerobot-eval --policy overrides"):
+        load_preset_file(tmp_path / "3dfa_bad.json")
+
+
 def test_protocol_extends_overrides_the_parent_and_rejects_loops(tmp_path):
     from lerobot_flowpolicies.bench.cli import _parse
 
