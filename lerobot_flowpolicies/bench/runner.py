@@ -631,9 +631,13 @@ class Bench:
         return _finished_training(self.train_run_dir(run))
 
     def train(self, run: RunSpec, ds: Dataset, run_dir: Path) -> TrainOutcome:
-        finished = _finished_training(run_dir)
-        if finished is not None:
-            return finished
+        """The finished training in ``run_dir``, made first if there is none. One harness process trains a
+        folder at a time: the others (a multitask protocol's other tasks, an inference-only preset
+        evaluated on its parent's training) wait for it and reuse what it made."""
+        with _exclusive(run_dir.parent / f"{run_dir.name}.lock"):
+            return _finished_training(run_dir) or self._train(run, ds, run_dir)
+
+    def _train(self, run: RunSpec, ds: Dataset, run_dir: Path) -> TrainOutcome:
         train_dir = run_dir / "train"
         resume = self.resumable(run, ds, run_dir)
         if resume is not None:

@@ -530,12 +530,31 @@ def test_unmarked_dataset_is_moved_aside_and_recorded_again(tmp_path, monkeypatc
     assert list(root.parent.glob(f"{root.name}.stale-*"))
 
 
+def probing_fcntl(contended):
+    """fcntl for runner.py: an exclusive lock first tries without blocking and sets ``contended`` when it
+    had to wait, so a test can hold its first caller until the second is known to be waiting."""
+    import fcntl
+
+    class ProbingFcntl:
+        LOCK_EX, LOCK_UN, LOCK_NB = fcntl.LOCK_EX, fcntl.LOCK_UN, fcntl.LOCK_NB
+
+        @staticmethod
+        def flock(fh, op):
+            if op == fcntl.LOCK_EX:
+                try:
+                    return fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    contended.set()  # held by the first caller: wait for it below
+            return fcntl.flock(fh, op)
+
+    return ProbingFcntl
+
+
 def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch):
     """Two harness processes (e.g. two training seeds) sharing a dataset: the second waits and reuses it.
 
     Deterministic: the recording does not finish until the other caller has found the dataset's lock
     taken (a non-blocking try that fails), so the second caller always goes through the waiting path."""
-    import fcntl
     import threading
 
     from lerobot_flowpolicies.bench import runner
@@ -545,20 +564,6 @@ def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch
     run = plan_runs(bench.cfg)[0]
     root = bench.work / "datasets" / bench.dataset_name(run.env, run.task)
     recordings, contended = [], threading.Event()
-
-    class ProbingFcntl:
-        """fcntl for runner.py: an exclusive lock first tries without blocking and says when it had to wait."""
-
-        LOCK_EX, LOCK_UN, LOCK_NB = fcntl.LOCK_EX, fcntl.LOCK_UN, fcntl.LOCK_NB
-
-        @staticmethod
-        def flock(fh, op):
-            if op == fcntl.LOCK_EX:
-                try:
-                    return fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    contended.set()  # held by the recording caller: wait for it below
-            return fcntl.flock(fh, op)
 
     def record_while_the_other_waits(cmd, log_path, **kw):
         recordings.append(cmd)
@@ -570,7 +575,7 @@ def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch
         )
         return CommandResult(0, 1.0, False, log_path)
 
-    monkeypatch.setattr(runner, "fcntl", ProbingFcntl)
+    monkeypatch.setattr(runner, "fcntl", probing_fcntl(contended))
     monkeypatch.setattr(runner, "run_command", record_while_the_other_waits)
     found, errors = [], []
 
@@ -588,6 +593,55 @@ def test_concurrent_runs_of_one_task_record_its_demos_once(tmp_path, monkeypatch
     assert not errors and found == [root, root]
     assert contended.is_set() and len(recordings) == 1  # it waited, then reused the finished recording
     assert not list(root.parent.glob(f"{root.name}.stale-*"))
+
+
+def test_a_parent_and_its_inference_preset_started_together_train_once(tmp_path, monkeypatch):
+    """3dfa_cpu and 3dfa_cpu_euler2 in two harness processes at once: the second waits on the training
+    folder's lock and evaluates the checkpoint the first made (deterministic, as the dataset test above)."""
+    import threading
+
+    from lerobot_flowpolicies.bench import runner
+    from lerobot_flowpolicies.bench.subproc import CommandResult
+
+    cfg = dict(
+        policies=["3dfa_cpu", "3dfa_cpu_euler2"], tasks=["reach-v3"], policy_train_steps={"3dfa_cpu": 5}
+    )
+    runs = plan_runs(Bench(_cfg(tmp_path, **cfg), show_progress=False).cfg)
+    ds = Dataset(tmp_path / "ds", "local/x", {"total_frames": 100, "features": {}}, None, None)
+    trainings, contended = [], threading.Event()
+
+    def train_while_the_other_waits(cmd, log_path, **kw):
+        trainings.append(cmd)
+        if not contended.wait(timeout=60):  # a safety net (a lock that does not exclude), not a timing
+            raise AssertionError("the second caller never reached the training lock")
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+        model = out / "checkpoints" / "000005" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "config.json").write_text("{}")
+        (model / "model.safetensors").write_bytes(b"")
+        (model.parent / "training_state").mkdir()
+        (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
+        return CommandResult(0, 1.0, False, log_path)
+
+    monkeypatch.setattr(runner, "fcntl", probing_fcntl(contended))
+    monkeypatch.setattr(runner, "run_command", train_while_the_other_waits)
+    found, errors = [], []
+
+    def worker(run):
+        try:
+            bench = Bench(_cfg(tmp_path, **cfg), show_progress=False)
+            found.append(bench.train(run, ds, bench.train_run_dir(run)).checkpoint)
+        except Exception as e:  # noqa: BLE001 - surfaced by the assert below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(r,)) for r in runs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert contended.is_set() and len(trainings) == 1 and "--steps=5" in trainings[0]
+    assert len(found) == 2 and found[0] == found[1] and found[0].parts[-3:-1] == ("checkpoints", "000005")
 
 
 def test_eval_seeds_must_not_overlap_demo_seeds(tmp_path):
