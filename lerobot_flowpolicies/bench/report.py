@@ -49,6 +49,9 @@ ABLATIONS = frozenset(
 )
 # Protocols that are checks of the machinery, not results (never in the headline).
 NOT_HEADLINE = re.compile(r"smoke|^quickstart$")
+# The Meta-World benchmarks the headline has a column for; the one-question studies (cpu-h3dp-gamma,
+# cpu-3dfdp-tracked, ...) have their own tables in docs/results/README.md.
+HEADLINE_METAWORLD = ("cpu", "cpu-breadth", "paper")
 # Meta-World success (%) per difficulty group as the 3D FDP paper reports it for itself and for DP3
 # (Noh et al. 2025, arXiv 2509.18676: 10 demos per task, every task of each group, GPU-scale training).
 PAPER_GROUP_RESULTS = {
@@ -312,10 +315,10 @@ def _episodes(rows: list[dict]) -> str:
 
 
 def headline_columns(success: list[dict], protocols_dir: Path | None = PROTOCOLS_DIR) -> list[dict]:
-    """One column per Meta-World protocol (its tasks' mean) and one per ALOHA task (best protocol)."""
+    """One column per Meta-World benchmark protocol (its tasks' mean) and one per ALOHA task (best protocol)."""
     columns = []
     for (preset, env), group in success_groups(success).items():
-        if env != "metaworld_3d" or NOT_HEADLINE.search(preset):
+        if env != "metaworld_3d" or preset not in HEADLINE_METAWORLD:
             continue
         tasks = declared_tasks(preset, env, group, protocols_dir)
         best = best_presets(group, tasks)

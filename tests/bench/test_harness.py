@@ -892,6 +892,12 @@ def test_headline_takes_each_policys_best_preset_but_never_an_ablation(tmp_path)
         ),
         results / "quickstart.json",
     )
+    write_result(  # a one-question study protocol has its own table, no headline column
+        success_row(
+            policy="h3dp", policy_label="h3dp_cpu_sample_gamma", preset="cpu-h3dp-gamma", success_rate=0.5
+        ),
+        results / "cpu-h3dp-gamma.json",
+    )
     text = report.headline_section(load_results(results, "success"), "docs/results/README.md", protocols)
     assert "| policy | Meta-World `cpu` (2 tasks) | ALOHA TransferCube |" in text
     assert "| `3dfdp` | 77.5 (`3dfdp_cpu`) | – |" in text
