@@ -473,6 +473,21 @@ def _no_subprocess(*a, **k):
     raise AssertionError(f"no subprocess expected, got {a[0] if a else k}")
 
 
+def fake_checkpoint(train_dir: Path, step: int) -> Path:
+    """What lerobot-train leaves after saving ``step``: the model folder and its training state."""
+    model = train_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+    model.mkdir(parents=True)
+    (model / "config.json").write_text("{}")
+    (model / "model.safetensors").write_bytes(b"")
+    (model.parent / "training_state").mkdir()
+    (model.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+    return model
+
+
+def output_dir(cmd: list[str]) -> Path:
+    return Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+
+
 def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_path, monkeypatch):
     monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", _no_subprocess)
     bench = Bench(_cfg(tmp_path), show_progress=False)
@@ -488,12 +503,7 @@ def test_finished_dataset_and_checkpoint_are_reused_without_subprocesses(tmp_pat
     assert ds.root == root and ds.record_command == "rec"
 
     run_dir = bench.work / "runs" / run.run_id("t")
-    model = run_dir / "train" / "checkpoints" / "000005" / "pretrained_model"
-    model.mkdir(parents=True)
-    (model / "config.json").write_text("{}")
-    (model / "model.safetensors").write_bytes(b"")
-    (model.parent / "training_state").mkdir()
-    (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
+    model = fake_checkpoint(run_dir / "train", 5)
     (run_dir / "train_done.json").write_text(
         json.dumps(
             {"checkpoint": str(model), "steps": 5, "wall_s": 12.0, "commands": ["train"], "commit": "0ldc0de"}
@@ -614,13 +624,7 @@ def test_a_parent_and_its_inference_preset_started_together_train_once(tmp_path,
         trainings.append(cmd)
         if not contended.wait(timeout=60):  # a safety net (a lock that does not exclude), not a timing
             raise AssertionError("the second caller never reached the training lock")
-        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
-        model = out / "checkpoints" / "000005" / "pretrained_model"
-        model.mkdir(parents=True)
-        (model / "config.json").write_text("{}")
-        (model / "model.safetensors").write_bytes(b"")
-        (model.parent / "training_state").mkdir()
-        (model.parent / "training_state" / "training_step.json").write_text('{"step": 5}')
+        fake_checkpoint(output_dir(cmd), 5)
         return CommandResult(0, 1.0, False, log_path)
 
     monkeypatch.setattr(runner, "fcntl", probing_fcntl(contended))
@@ -675,15 +679,9 @@ def test_wall_clock_budget_sets_steps_from_calibration_and_falls_back_on_hard_st
             for k in range(1, steps + 1):
                 on_line(f"Training:  {k}/{steps} [00:01<00:01, 2.00step/s]", 10 + k / 2)
             return CommandResult(0, 10 + steps / 2, False, log_path)
-        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
         save = int(next(a for a in cmd if a.startswith("--save_freq=")).split("=")[1])
         for s in (save, 2 * save):  # killed after two periodic checkpoints
-            m = out / "checkpoints" / f"{s:06d}" / "pretrained_model"
-            m.mkdir(parents=True)
-            (m / "config.json").write_text("{}")
-            (m / "model.safetensors").write_bytes(b"")
-            (m.parent / "training_state").mkdir()
-            (m.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": s}))
+            fake_checkpoint(output_dir(cmd), s)
         return CommandResult(-2, deadline_s + 1, True, log_path)
 
     monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", fake_run)
@@ -717,13 +715,7 @@ def test_fixed_step_count_of_a_preset_skips_calibration_and_watchdog(tmp_path, m
 
     def fake_run(cmd, log_path, *, on_line=None, deadline_s=None, **kw):
         cmds.append((cmd, deadline_s))
-        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
-        m = out / "checkpoints" / "000250" / "pretrained_model"
-        m.mkdir(parents=True)
-        (m / "config.json").write_text("{}")
-        (m / "model.safetensors").write_bytes(b"")
-        (m.parent / "training_state").mkdir()
-        (m.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": 250}))
+        fake_checkpoint(output_dir(cmd), 250)
         return CommandResult(0, 5.0, False, log_path)
 
     monkeypatch.setattr("lerobot_flowpolicies.bench.runner.run_command", fake_run)
