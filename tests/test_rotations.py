@@ -343,3 +343,20 @@ def test_interpolate_is_linear_in_position_and_gripper_and_slerps_the_orientatio
     assert_allclose(ex.interpolate([a, b], 0), [0, 0, 0, 1, 0, 0, 0, 1])  # before the first: held
     assert_allclose(ex.interpolate([a, b], 15), [0.5, 1, 1.5, *_about_z(45), 0.5])
     assert_allclose(ex.interpolate([a, b], 30), [1, 2, 3, *b.quat, 0])  # after the last: held
+
+
+def test_quaternion_sign_alignment_and_normalisation_by_hand():
+    from lerobot_flowpolicies.spatial.rotations import align_quaternion_signs, normalize_quaternions
+
+    ref = torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    q = torch.tensor([[-0.6, 0.8, 0.0, 0.0], [0.0, 0.6, 0.8, 0.0]])  # dots -0.6 (flipped), 0.6 (kept)
+    assert torch.equal(
+        align_quaternion_signs(q, ref), torch.tensor([[0.6, -0.8, 0.0, 0.0], [0.0, 0.6, 0.8, 0.0]])
+    )
+    orthogonal = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # dot 0: kept as it is
+    assert torch.equal(align_quaternion_signs(orthogonal, ref[:1]), orthogonal)
+    mean = torch.tensor([[0.5, 0.5, 0.5, 0.5], [3.0, 0.0, 4.0, 0.0]]) * 0.5  # norms 0.5, 2.5
+    torch.testing.assert_close(
+        normalize_quaternions(mean), torch.tensor([[0.5, 0.5, 0.5, 0.5], [0.6, 0.0, 0.8, 0.0]])
+    )
+    assert torch.equal(normalize_quaternions(torch.zeros(1, 4)), torch.zeros(1, 4))  # no division by zero

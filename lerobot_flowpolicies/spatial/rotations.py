@@ -114,6 +114,17 @@ def canonical_quaternion(q):
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def align_quaternion_signs(q: Tensor, reference: Tensor) -> Tensor:
+    """q or -q (wxyz, (..., 4)), whichever has a non-negative dot product with ``reference``: the same
+    rotations, signed so that averaging them with the reference does not cancel them out."""
+    return torch.where((q * reference).sum(-1, keepdim=True) < 0, -q, q)
+
+
+def normalize_quaternions(q: Tensor, eps: float = 1e-8) -> Tensor:
+    """(..., 4) scaled to unit norm (a mean of unit quaternions is shorter than 1)."""
+    return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+
 # -- torch: matrices and the 6D representation (batched) ---------------------------------------------
 
 

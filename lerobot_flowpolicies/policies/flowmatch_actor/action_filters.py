@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from lerobot_flowpolicies.spatial.rotations import align_quaternion_signs, normalize_quaternions
+
 QUAT = slice(3, 7)  # per-arm layout of ee_quat actions: xyz, quaternion wxyz, gripper
 
 
@@ -78,11 +80,10 @@ class ChunkEnsembler:
 
     def _align_quaternions(self, new: Tensor, reference: Tensor) -> Tensor:
         arms, ref = self._arms(new).clone(), self._arms(reference)
-        flip = (arms[..., QUAT] * ref[..., QUAT]).sum(-1, keepdim=True) < 0
-        arms[..., QUAT] = torch.where(flip, -arms[..., QUAT], arms[..., QUAT])
+        arms[..., QUAT] = align_quaternion_signs(arms[..., QUAT], ref[..., QUAT])
         return arms.reshape(new.shape)
 
     def _normalise_quaternions(self, x: Tensor) -> Tensor:
         arms = self._arms(x).clone()
-        arms[..., QUAT] = arms[..., QUAT] / arms[..., QUAT].norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        arms[..., QUAT] = normalize_quaternions(arms[..., QUAT])
         return arms.reshape(x.shape)
