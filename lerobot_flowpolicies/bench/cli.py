@@ -144,6 +144,12 @@ def preset_flags(spec: str, dataset_root: str | None = None) -> list[str]:
             info = json.loads((Path(dataset_root) / "meta" / "info.json").read_text())
             feats = select_input_features(info["features"], preset.input_keys, preset.exclude_input_keys)
             flags.append(f"--policy.input_features={json.dumps(feats, separators=(',', ':'))}")
+    if preset.inference_overrides:  # not training flags: what lerobot-eval adds to this preset's checkpoint
+        print(
+            f"# {preset.label} trains as {preset.train_label}; evaluate with lerobot-eval "
+            f"--policy.path=... {' '.join(preset.inference_args())}",
+            file=sys.stderr,
+        )
     return flags
 
 

@@ -203,3 +203,13 @@ def test_flags_refuses_a_value_the_shell_would_split_and_quotes_it_for_eval(caps
     ]
     assert cli.main(["flags", "3dfa_cpu", "--dataset-root=x"]) == 2
     assert "unknown argument '--dataset-root=x'" in capsys.readouterr().err
+
+
+def test_an_inference_only_preset_prints_its_parents_training_flags_and_its_eval_flags(capsys):
+    assert flags_output(capsys, "3dfa_cpu_euler1") == flags_output(capsys, "3dfa_cpu")
+    assert cli.main(["flags", "3dfa_cpu_euler1"]) == 0
+    err = capsys.readouterr().err
+    assert (
+        "3dfa_cpu_euler1 trains as 3dfa_cpu; evaluate with lerobot-eval --policy.path=... --policy.num_inference_steps=1"
+        in err
+    )
