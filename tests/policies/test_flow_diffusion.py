@@ -697,12 +697,15 @@ def test_cpu_presets_are_valid_config_overrides(name):
 
     preset = load_preset_file(REPO / "configs" / "policies" / name)
     assert preset.policy_type == "3dfdp"
-    fields = preset.policy_overrides
+    fields = {**preset.policy_overrides, **preset.inference_overrides}
     # every preset names its prediction type, so a change of the config default leaves it as it was
     assert fields["prediction_type"] == ("epsilon" if name.endswith("_eps.json") else "sample")
     assert fields.get("query_points", "per_frame") == ("tracked" if "tracked" in name else "per_frame")
     unknown = set(fields) - set(FlowDiffusion3DConfig.__dataclass_fields__)
     assert not unknown, f"{name} sets unknown fields {unknown}"
+    if preset.train_label != preset.label:  # evaluation-only: its training is its parent's, tested as that
+        FlowDiffusion3DConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        return
     # the preset at full size (1024 points, 100 queries) builds and trains one step
     cfg = FlowDiffusion3DConfig(
         device="cpu",
