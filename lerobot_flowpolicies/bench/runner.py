@@ -537,7 +537,14 @@ class Bench:
 
     def fixed_steps(self, run: RunSpec) -> int | None:
         """The protocol's fixed step count for this preset (``policy_train_steps``), if it lists one."""
-        steps = self.cfg.policy_train_steps.get(run.preset.train_label)  # an inference variant: its parent's
+        preset = run.preset
+        if preset.label != preset.train_label and preset.label in self.cfg.policy_train_steps:
+            raise ValueError(
+                f"policy_train_steps lists {preset.label!r}, an evaluation-only preset: it trains nothing "
+                f"of its own but is evaluated on {preset.train_label!r}'s training, so give the step count "
+                f"under {preset.train_label!r} (found {self.cfg.policy_train_steps})"
+            )
+        steps = self.cfg.policy_train_steps.get(preset.train_label)
         return None if steps is None else int(steps)
 
     def wall_budget(self, run: RunSpec) -> float | None:

@@ -260,6 +260,19 @@ def test_an_inference_only_preset_is_evaluated_on_its_parents_training(tmp_path)
     assert fast_run.run_id("t") != base_run.run_id("t")
     assert bench.result_path(fast_run) != bench.result_path(base_run)
     assert bench.fixed_steps(fast_run) == bench.fixed_steps(base_run) == 700
+    listed_by_own_label = Bench(
+        _cfg(
+            tmp_path,
+            policies=["3dfa_cpu_euler2"],
+            tasks=["reach-v3"],
+            policy_train_steps={"3dfa_cpu_euler2": 90},
+        ),
+        show_progress=False,
+    )
+    with pytest.raises(
+        ValueError, match="lists '3dfa_cpu_euler2', an evaluation-only preset.*under '3dfa_cpu'"
+    ):
+        listed_by_own_label.fixed_steps(plan_runs(listed_by_own_label.cfg)[0])
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     fast_cmd = bench.eval_command(fast_run, ckpt, tmp_path / "eval", 2)

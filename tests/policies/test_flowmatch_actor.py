@@ -958,7 +958,7 @@ def test_cpu_presets_are_valid_configs():
     assert {"3dfa_cpu", "3dfa_cpu_ema", "3dfa_cpu_fpn4"} <= set(names), names
     schedules, history = {}, {}
     relative, dropouts, zooms, emas, stages, languages = {}, {}, {}, {}, {}, {}
-    for name in list(names):
+    for name in names:
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
         fields = {**preset.policy_overrides, **preset.inference_overrides}
@@ -966,7 +966,6 @@ def test_cpu_presets_are_valid_configs():
             **{k: (tuple(v) if k == "optimizer_betas" else v) for k, v in fields.items()}
         )
         if preset.train_label != name:  # evaluation-only: trains as its parent, checked below through it
-            names.remove(name)
             continue
         assert cfg.backbone_num_stages <= 4
         schedules[name] = cfg.get_scheduler_preset()
