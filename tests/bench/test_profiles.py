@@ -61,3 +61,18 @@ def test_env_steps_are_interleaved_in_rotating_order_with_the_same_actions():
     ]
     assert [a for _, a in log] == [0.0] * 3 + [1.0] * 3 + [2.0] * 3
     assert set(out) == {"after", "before", "stock"} and all(v["mean_ms"] >= 0 for v in out.values())
+
+
+def test_train_option_variants_parse_fields_as_json_and_refuse_unknown_suffixes():
+    import pytest
+
+    from lerobot_flowpolicies.studies.train_options import Variant, parse_variant
+
+    assert parse_variant("3dfa_cpu") == Variant("3dfa_cpu", "3dfa_cpu", {}, None)
+    v = parse_variant(" 3dfa_cpu:attention_dropout=0,backbone=resnet18,augment_zoom_range=[0.9,1.1]@bf16 ")
+    assert (v.preset, v.autocast) == ("3dfa_cpu", "bf16")
+    assert v.fields == {"attention_dropout": 0, "backbone": "resnet18", "augment_zoom_range": [0.9, 1.1]}
+    with pytest.raises(ValueError, match="the only autocast suffix is '@bf16', found '@fp16'"):
+        parse_variant("3dfa_cpu@fp16")
+    with pytest.raises(ValueError, match="expected field=value after ':', found 'dropout'"):
+        parse_variant("3dfa_cpu:dropout")

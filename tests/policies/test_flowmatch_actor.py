@@ -957,7 +957,7 @@ def test_cpu_presets_are_valid_configs():
     names = sorted(p.stem for p in PRESET_DIR.glob("3dfa_*.json"))
     assert {"3dfa_cpu", "3dfa_cpu_ema", "3dfa_cpu_fpn4"} <= set(names), names
     schedules, history = {}, {}
-    relative, dropouts, zooms, emas, stages, languages = {}, {}, {}, {}, {}, {}
+    relative, dropouts, zooms, emas, stages, languages, resizes = {}, {}, {}, {}, {}, {}, {}
     for name in names:
         preset = resolve_preset(name)
         assert preset.policy_type == "3dfa"
@@ -976,6 +976,7 @@ def test_cpu_presets_are_valid_configs():
         emas[name] = cfg.use_ema
         stages[name] = cfg.backbone_num_stages
         languages[name] = cfg.use_language
+        resizes[name] = cfg.resize_shape
     assert history["3dfa_cpu"] == [-2, -1, 0] and history["3dfa_cpu_nhist1"] == [0]
     assert {n: r for n, r in relative.items() if r} == {
         "3dfa_cpu_relative": "offsets",
@@ -995,6 +996,8 @@ def test_cpu_presets_are_valid_configs():
         200,
     )
     assert [n for n, lang in languages.items() if lang] == ["3dfa_cpu_multitask"]  # the rest are single-task
+    # the training-speed option; every row before it saw the env's full image
+    assert {n: r for n, r in resizes.items() if r} == {"3dfa_cpu_96px": [96, 96]}
 
 
 # ---------------------------------------------------------------------------------------------
