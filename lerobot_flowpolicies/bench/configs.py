@@ -149,6 +149,12 @@ class LatencyConfig:
     work_dir: Path = REPO_ROOT / "outputs" / "bench"
     seed: int = 0
 
+    def __post_init__(self):
+        # draccus reads values as YAML, where a bare `off` is the boolean false: `--autocast=off`, the
+        # form every latency row's command records, must mean "off", not "False"
+        if self.autocast in (False, "False", "false"):
+            self.autocast = "off"
+
 
 @dataclass
 class QuickstartConfig:

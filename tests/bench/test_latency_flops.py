@@ -57,6 +57,18 @@ def test_autocast_option_resolution_and_errors():
         lat.resolve_autocast("fp8", yes)
 
 
+def test_autocast_off_on_the_command_line_is_the_string_off():
+    """draccus reads `off` as YAML's false; the flag every latency row's command records must still parse."""
+    from lerobot_flowpolicies.bench.cli import _parse
+    from lerobot_flowpolicies.bench.configs import LatencyConfig
+
+    for flag, mode in (("--autocast=off", "off"), ("--autocast=auto", "auto"), ("--autocast=bf16", "bf16")):
+        cfg = _parse(LatencyConfig, [flag])
+        assert cfg.autocast == mode and lat.resolve_autocast(cfg.autocast, {"native_bf16": True}) == (
+            None if mode == "off" else "bf16"
+        )
+
+
 def test_bf16_autocast_context_changes_matmul_dtype_only_when_asked():
     a = torch.randn(4, 4)
     with lat._amp("cpu", "bf16"):
