@@ -474,7 +474,23 @@ def group_tables(success: list[dict], protocols_dir: Path | None = PROTOCOLS_DIR
             f"The last {len(PAPER_GROUP_RESULTS)} rows are {PAPER_SOURCE}; their `overall` is left empty rather "
             "than derived from groups of different sizes. Our rows are CPU-budget runs on a sample of each group.\n"
         )
+        if demos := expert_seeds_line(rows, tasks):
+            out.append(demos + "\n")
     return "\n".join(out) + ("\n" if out else "")
+
+
+def expert_seeds_line(rows: list[dict], tasks: list[str]) -> str:
+    """How many seeds each task's scripted expert took for its accepted demos (a seed whose episode fails is
+    skipped, so a weak expert shows as more seeds than demos)."""
+    taken: dict[str, tuple[int, int]] = {}
+    for r in rows:
+        seeds, rate = r.get("demo_seeds"), r.get("demo_acceptance_rate")
+        if seeds and rate and r["task"] not in taken:
+            taken[r["task"]] = (len(seeds), round(len(seeds) / rate))
+    if not taken:
+        return ""
+    cells = [f"{t} {taken[t][0]} of {taken[t][1]}" for t in tasks if t in taken]
+    return "Scripted demos, accepted of the seeds the expert was run on: " + ", ".join(cells) + "."
 
 
 # -- plots -----------------------------------------------------------------------------------------

@@ -1017,9 +1017,14 @@ def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_fig
         ("stick-pull-v3", 0.4),
     ):
         write_result(
-            success_row(
-                policy="3dfa", policy_label="3dfa_cpu", task=task, preset="cpu-breadth", success_rate=rate
-            ),
+            {
+                **success_row(
+                    policy="3dfa", policy_label="3dfa_cpu", task=task, preset="cpu-breadth", success_rate=rate
+                ),
+                # basketball's expert failed 2 of 12 seeds: 10 accepted demos at a rate of 10/12
+                "demo_seeds": list(range(12 if task == "basketball-v3" else 10))[:10],
+                "demo_acceptance_rate": 10 / 12 if task == "basketball-v3" else 1.0,
+            },
             results / f"cpu-breadth__3dfa_cpu__metaworld_3d__{task}__seed0.json",
         )
     # diffusion_cpu on two seeds of one hard task: (0.1 + 0.3) / 2 = 20.0
@@ -1040,6 +1045,10 @@ def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_fig
     assert f"| 3D FDP, {paper} | 86.5 | 55.3 | 55.6 | 47.9 | – |" in text
     assert f"| DP3, {paper} | 85.8 | 51.1 | 52.4 | 46.5 | – |" in text
     assert "arXiv 2509.18676" in text
+    assert (
+        "Scripted demos, accepted of the seeds the expert was run on: coffee-button-v3 10 of 10, "
+        "lever-pull-v3 10 of 10, basketball-v3 10 of 12, shelf-place-v3 10 of 10, stick-pull-v3 10 of 10."
+    ) in text
     # a protocol that does not sample every group gets no group table
     _protocol(protocols, "cpu-breadth", ["coffee-button-v3", "basketball-v3"])
     assert report.group_tables(load_results(results, "success"), protocols) == ""
