@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
+import shlex
 import statistics
 import time
 from dataclasses import dataclass
@@ -573,7 +574,7 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
             "machine": machine,
             "versions": versions,
             "created": stamp,
-            "command": "flowpolicies-bench latency " + " ".join(_cli_of(cfg)),
+            "command": shlex.join(["flowpolicies-bench", "latency", *_cli_of(cfg)]),
         }
         suffix = (f"_{safe_name(cfg.label)}" if cfg.label else "") + (f"_{autocast}" if autocast else "")
         path = (
@@ -599,6 +600,7 @@ def _round(x: float | None, digits: int = 5) -> float | None:
 
 
 def _cli_of(cfg: LatencyConfig) -> list[str]:
+    """The flags that reproduce this measurement (the row's ``command``; tests parse it back)."""
     out = []
     for name in (
         "policies",

@@ -83,3 +83,30 @@ def test_report_fraction_of_peak_column():
     assert _peak({"chunk_fraction_of_peak": 0.031, "train_fraction_of_peak": 0.12}) == "3.1% / 12.0%"
     assert _peak({"chunk_fraction_of_peak": 0.031, "train_fraction_of_peak": None}) == "3.1% / –"
     assert _peak({"speedup": 4.2}) == "–"  # rows measured before the column
+
+
+def test_a_latency_rows_command_parses_back_to_the_same_measurement():
+    """The row's ``command`` is what a reader reruns: through a shell and the CLI parser it must give the
+    same settings (lists with spaces and quotes, ``--autocast=off``)."""
+    import shlex
+
+    from lerobot_flowpolicies.bench.cli import _parse
+    from lerobot_flowpolicies.bench.configs import LatencyConfig
+
+    cfg = LatencyConfig(
+        policies=["3dfa_cpu", "3dfa_cpu_euler1"],
+        baselines=["diffusion_cpu", "act_cpu"],
+        task="button-press-v3",
+        devices=["cpu"],
+        batch_sizes=[1, 4],
+        train_iters=3,
+        num_threads=1,
+        autocast="off",
+    )
+    command = shlex.join(["flowpolicies-bench", "latency", *lat._cli_of(cfg)])
+    words = shlex.split(command)
+    assert words[:2] == ["flowpolicies-bench", "latency"]
+    again = _parse(LatencyConfig, words[2:])
+    for name in ("policies", "baselines", "reference", "task", "devices", "batch_sizes", "train_iters"):
+        assert getattr(again, name) == getattr(cfg, name), name
+    assert again.autocast == "off" and again.num_threads == 1
