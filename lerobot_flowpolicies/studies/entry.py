@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
+import sys
 from pathlib import Path
 
 
@@ -19,8 +21,11 @@ def prepare_process(num_threads: int = 1) -> None:
 
 
 def study_command(module: str, argv: list[str] | None) -> str:
-    """The command a report says it came from: ``python -m <module> <args>``."""
-    return " ".join([f"python -m {module}", *(argv or [])])
+    """The command a report says it came from, ready for a shell: ``python -m <module> <args>``.
+
+    ``argv`` None is a run from the command line (``main()``), whose flags are ``sys.argv[1:]``."""
+    args = sys.argv[1:] if argv is None else argv
+    return shlex.join(["python", "-m", module, *args])
 
 
 def print_report(report: dict, out: str | Path | None = None) -> None:

@@ -8,6 +8,7 @@ import ast
 import dataclasses
 import json
 import re
+import sys
 from pathlib import Path
 
 import pytest
@@ -315,11 +316,21 @@ def test_flow_label_accuracy_summarises_the_label_errors_of_the_first_episodes(m
     }
 
 
-def test_a_studys_command_and_report(tmp_path, capsys):
+def test_a_studys_command_and_report(tmp_path, capsys, monkeypatch):
     from lerobot_flowpolicies.studies.entry import print_report, study_command
 
-    assert study_command("lerobot_flowpolicies.studies.x", None) == "python -m lerobot_flowpolicies.studies.x"
     assert study_command("m", ["--a=1", "--b"]) == "python -m m --a=1 --b"
+    assert study_command("m", []) == "python -m m"
+    # a shell must get the flags back as they were given (';' and spaces included)
+    assert (
+        study_command("m", ["--variants=a;b@bf16", "--x=[1, 2]"])
+        == "python -m m '--variants=a;b@bf16' '--x=[1, 2]'"
+    )
+    monkeypatch.setattr(sys, "argv", ["/venv/lib/x.py", "--rounds=5"])  # main() run from the command line
+    assert (
+        study_command("lerobot_flowpolicies.studies.x", None)
+        == "python -m lerobot_flowpolicies.studies.x --rounds=5"
+    )
     print_report({"a": 1, "p": Path("q")}, tmp_path / "sub" / "r.json")
     assert json.loads(capsys.readouterr().out) == {"a": 1, "p": "q"}
     assert json.loads((tmp_path / "sub" / "r.json").read_text()) == {"a": 1, "p": "q"}
