@@ -362,6 +362,28 @@ def chunk_flops(p: Prepared, b: int, device: str) -> int:
     return flops
 
 
+def images_as_float(batch: dict, camera_keys) -> dict:
+    """uint8 camera frames in [0, 1] floats, in place, as LeRobot's dataset hands them to lerobot-train."""
+    import torch
+
+    for k in camera_keys:
+        if k in batch and batch[k].dtype == torch.uint8:
+            batch[k] = batch[k].float() / 255.0
+    return batch
+
+
+def optimizer_step(policy, optimizer, batch: dict, device: str, autocast: str | None = None) -> None:
+    """One training update as lerobot-train makes it: forward (under autocast), backward, step, and the
+    policy's own ``update`` (our EMA) where it has one."""
+    with _amp(device, autocast):
+        loss, _ = policy.forward(batch)
+    loss.backward()
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    if hasattr(policy, "update"):
+        policy.update()
+
+
 def train_throughput(
     policy, pcfg, pre, meta, device: str, cfg: LatencyConfig, autocast: str | None = None
 ) -> tuple[float, float]:
@@ -378,17 +400,7 @@ def train_throughput(
     policy.train()
 
     def step(batch):
-        for k in meta.camera_keys:
-            if k in batch and batch[k].dtype == torch.uint8:
-                batch[k] = batch[k].float() / 255.0
-        batch = pre(batch)
-        with _amp(device, autocast):
-            loss, _ = policy.forward(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        if hasattr(policy, "update"):
-            policy.update()
+        optimizer_step(policy, optimizer, pre(images_as_float(batch, meta.camera_keys)), device, autocast)
 
     it = iter(loader)
 

@@ -84,6 +84,8 @@ def train_step_parts(p, cfg, steps: int) -> dict:
     import torch
     from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
 
+    from lerobot_flowpolicies.bench import latency as lat
+
     ds = LeRobotDataset(
         p.meta.repo_id, root=p.meta.root, delta_timestamps=resolve_delta_timestamps(p.pcfg, p.meta)
     )
@@ -98,10 +100,7 @@ def train_step_parts(p, cfg, steps: int) -> dict:
             t0 = time.perf_counter()
             batch = next(loader)
             t1 = time.perf_counter()
-            for k in p.meta.camera_keys:
-                if k in batch and batch[k].dtype == torch.uint8:
-                    batch[k] = batch[k].float() / 255.0
-            batch = p.pre(batch)
+            batch = p.pre(lat.images_as_float(batch, p.meta.camera_keys))
             t2 = time.perf_counter()
             loss, _ = p.policy.forward(batch)
             t3 = time.perf_counter()

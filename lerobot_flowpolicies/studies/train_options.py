@@ -87,10 +87,7 @@ def prepared_variant(v: Variant, meta, batch_size: int, n_batches: int, seed: in
     )
     batches = []
     for batch in loader:
-        for k in meta.camera_keys:
-            if k in batch and batch[k].dtype == torch.uint8:
-                batch[k] = batch[k].float() / 255.0
-        batches.append(pre(batch))
+        batches.append(pre(lat.images_as_float(batch, meta.camera_keys)))
         if len(batches) == n_batches:
             break
     optimizer = pcfg.get_optimizer_preset().build(policy.get_optim_params())
@@ -132,11 +129,7 @@ def main(argv=None):
         v, policy, optimizer, batches = built[name]
         batch = dict(batches[i % len(batches)])
         t0 = time.perf_counter()
-        with lat._amp("cpu", v.autocast):
-            loss, _ = policy.forward(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
+        lat.optimizer_step(policy, optimizer, batch, "cpu", v.autocast)
         return time.perf_counter() - t0
 
     for name in built:
