@@ -44,6 +44,9 @@ def _same_samples_as_stock_reader(root, repo_id: str = "local/mw_test"):
 
 @pytest.mark.slow
 def test_patched_reader_returns_identical_samples(metaworld_dataset, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_flowpolicies.integration.arrow_format import FORMAT_TYPE
     from tests.conftest import run_cli
 
     # The recording (RGB + depth frames as images, calibration, point clouds, flow labels) and the copy
@@ -61,23 +64,48 @@ def test_patched_reader_returns_identical_samples(metaworld_dataset, tmp_path):
             f"--operation.feature_names={json.dumps(drop)}",
         ]
     )
-    for root in (metaworld_dataset, view):
+    images_only = tmp_path / "images_only"  # what LeRobot's diffusion trains on: nothing for the Arrow format
+    arrays = [
+        k
+        for k in LeRobotDataset("local/mw_test", root=metaworld_dataset).meta.features
+        if k.startswith(
+            (
+                "observation.point_cloud",
+                "observation.scene_flow",
+                "observation.intrinsics",
+                "observation.extrinsics",
+            )
+        )
+    ]
+    run_cli(
+        [
+            "lerobot-edit-dataset",
+            "--repo_id=local/mw_test",
+            f"--root={metaworld_dataset}",
+            "--new_repo_id=local/mw_images",
+            f"--new_root={images_only}",
+            "--operation.type=remove_feature",
+            f"--operation.feature_names={json.dumps(arrays)}",
+        ]
+    )
+    for root in (metaworld_dataset, view, images_only):
         ds = _same_samples_as_stock_reader(root)
-        # the torch formatter serves the view; the recording's image columns keep LeRobot's transform
-        assert (ds.hf_dataset.format["type"] == "torch") == (root == view), root
+        # point clouds and flow are read from their Arrow buffers; a dataset without array columns keeps
+        # LeRobot's transform as it is
+        assert (ds.hf_dataset.format["type"] == FORMAT_TYPE) == (root != images_only), root
 
 
 @pytest.mark.slow
-def test_video_datasets_keep_lerobots_transform(metaworld_dataset, tmp_path):
-    """RGB and depth as mp4 (lerobot-record's default): plain parquet columns, but LeRobot's frame-timestamp query
-    needs its own format."""
+def test_video_datasets_read_the_same_samples(metaworld_dataset, tmp_path):
+    """RGB and depth as mp4 (lerobot-record's default): LeRobot's frame-timestamp query reads the parquet's
+    timestamps through the same format."""
     from tests.production.real_robot_data import build_real_robot_dataset
 
     root, _, _ = build_real_robot_dataset(
         metaworld_dataset, tmp_path / "video", repo_id="local/video", depth_as_video=True
     )
     ds = _same_samples_as_stock_reader(root, "local/video")
-    assert ds.meta.video_keys and ds.hf_dataset.format["type"] != "torch"
+    assert ds.meta.video_keys
 
 
 def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset):
@@ -115,3 +143,32 @@ def test_history_keys_patch_loads_history_only_for_named_keys(metaworld_dataset)
     assert factory.resolve_delta_timestamps(
         diffusion, meta
     ) == lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(diffusion, meta)
+
+
+def test_3dfdp_reads_the_flow_labels_of_the_current_frame_only(metaworld_dataset):
+    """State and cloud keep their n_obs_steps history; the labels, of which the loss reads the current frame's,
+    are loaded once, and equal the last step of LeRobot's window."""
+    from lerobot.datasets import factory
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_flowpolicies.integration import lerobot_patches
+    from lerobot_flowpolicies.integration.keys import OBS_POINT_CLOUD, SCENE_FLOW_KEYS
+    from lerobot_flowpolicies.policies.flow_diffusion.configuration_flow_diffusion import (
+        FlowDiffusion3DConfig,
+    )
+
+    assert lerobot_patches.install_history_keys_patch()
+    meta = LeRobotDataset("local/mw_test", root=metaworld_dataset).meta
+    cfg = FlowDiffusion3DConfig(n_obs_steps=2)
+    deltas = factory.resolve_delta_timestamps(cfg, meta)
+    stock_deltas = lerobot_patches._ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(cfg, meta)
+    assert not set(SCENE_FLOW_KEYS) & set(deltas)
+    assert set(SCENE_FLOW_KEYS) <= set(stock_deltas)
+    assert deltas[OBS_POINT_CLOUD] == stock_deltas[OBS_POINT_CLOUD] and len(deltas[OBS_POINT_CLOUD]) == 2
+    ours = LeRobotDataset("local/mw_test", root=metaworld_dataset, delta_timestamps=deltas)
+    stock = LeRobotDataset("local/mw_test", root=metaworld_dataset, delta_timestamps=stock_deltas)
+    for i in (0, 9):
+        a, b = ours[i], stock[i]
+        for key in SCENE_FLOW_KEYS:
+            assert torch.equal(a[key], b[key][-1]), key
+        assert torch.equal(a[OBS_POINT_CLOUD], b[OBS_POINT_CLOUD])

@@ -5,10 +5,10 @@ turns Arrow data into Python lists and then into tensors, and with delta timesta
 `DatasetReader._query_hf_dataset` reads `hf_dataset[key][indices]`, which in `datasets` 4.x formats
 whole rows for every key. On our datasets (1024x6 point clouds, 16x100x3 scene flow) that made
 3dfdp training data-bound. The patch reads each queried key from a single-column
-view, and where the parquet holds no images or language rows (the only columns that transform does
-more for than `torch.tensor`) and the dataset has no videos, it formats with `datasets`' own torch formatter (Arrow -> NumPy ->
-tensor, faster). Either way the samples are the very same tensors, dtypes included
-(tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to keep LeRobot's.
+view, and formats the fixed-shape numeric columns straight from their Arrow buffers, leaving images,
+strings and language rows to LeRobot's transform (`arrow_format.py`). The samples are the very same
+tensors, dtypes included (tests/test_lerobot_patches.py). Set FLOWPOLICIES_DISABLE_DATASET_PATCH=1 to
+keep LeRobot's.
 
 pandas with our multi-dimensional columns (three upstream `datasets` bugs, one fix): see
 `install_pandas_array_patch`.
@@ -50,31 +50,17 @@ def _query_hf_dataset_by_column(self, query_indices: dict[str, list[int]]) -> di
     return result
 
 
-def _torch_formattable(hf_dataset) -> bool:
-    """No column that `hf_transform_to_torch` treats specially (PIL images, language rows)."""
-    import datasets
-    from lerobot.datasets.language import LANGUAGE_COLUMNS
+def _load_hf_dataset_arrow_columns(self):
+    from lerobot.datasets.io_utils import hf_transform_to_torch
 
-    def plain(feature) -> bool:
-        if isinstance(feature, datasets.Value):
-            return feature.dtype not in ("string", "large_string", "null")
-        if isinstance(feature, (datasets.Array2D, datasets.Array3D, datasets.Array4D, datasets.Array5D)):
-            return True
-        if isinstance(feature, (datasets.List, datasets.LargeList)):
-            return plain(feature.feature)
-        return False  # Image, Video, dicts, anything new: LeRobot's own transform
+    from lerobot_flowpolicies.integration.arrow_format import has_array_columns, use_arrow_columns
 
-    return not any(k in LANGUAGE_COLUMNS for k in hf_dataset.features) and all(
-        plain(f) for f in hf_dataset.features.values()
-    )
-
-
-def _load_hf_dataset_torch_format(self):
     hf_dataset = _ORIGINAL_LOAD_HF_DATASET(self)
-    # Datasets with videos keep LeRobot's transform: its frame-timestamp query (`_get_query_timestamps`)
-    # expects the list of scalar tensors that transform returns, not one tensor.
-    if not self._meta.video_keys and _torch_formattable(hf_dataset):
-        hf_dataset.set_format("torch")
+    # Only where the dataset has LeRobot's own transform (the one the format applies to the other columns)
+    # and array columns to gain on.
+    transform = hf_dataset.format["format_kwargs"].get("transform")
+    if transform is hf_transform_to_torch and has_array_columns(hf_dataset.data.schema):
+        use_arrow_columns(hf_dataset, transform=hf_transform_to_torch)
     return hf_dataset
 
 
@@ -91,7 +77,7 @@ def install_dataset_query_patch() -> bool:
     _ORIGINAL, _ORIGINAL_LOAD_HF_DATASET = reader._query_hf_dataset, reader._load_hf_dataset
     _query_hf_dataset_by_column._flowpolicies_patch = True
     reader._query_hf_dataset = _query_hf_dataset_by_column
-    reader._load_hf_dataset = _load_hf_dataset_torch_format
+    reader._load_hf_dataset = _load_hf_dataset_arrow_columns
     return True
 
 
@@ -168,17 +154,26 @@ def install_resume_rng_patch() -> bool:
 # RGB-D frame, so stock LeRobot decodes 3 images and 3 depth maps per sample to use one of each (a third
 # of a 3dfa training step on ALOHA). A config that names `observation_history_keys` gets the history
 # for those keys only; the other observation keys are read for the current frame (no time dim), exactly
-# what the env gives at inference. Configs without the attribute (or with None) are untouched.
+# what the env gives at inference. A config that names `observation_current_frame_keys` instead keeps the
+# history for every observation key but those (3dfdp: the scene-flow labels, whose current frame is the
+# only one its loss reads, while state and cloud keep their n_obs_steps). Configs without either attribute
+# (or with None) are untouched.
 _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS = None
 
 
 def _resolve_delta_timestamps_for_history_keys(cfg, ds_meta):
     delta_timestamps = _ORIGINAL_RESOLVE_DELTA_TIMESTAMPS(cfg, ds_meta)
+    if delta_timestamps is None:
+        return None
     history_keys = getattr(cfg, "observation_history_keys", None)
-    if delta_timestamps is None or history_keys is None:
+    current_frame_keys = getattr(cfg, "observation_current_frame_keys", None) or ()
+    if history_keys is None and not current_frame_keys:
         return delta_timestamps
     kept = {
-        k: v for k, v in delta_timestamps.items() if not k.startswith("observation.") or k in history_keys
+        k: v
+        for k, v in delta_timestamps.items()
+        if not k.startswith("observation.")
+        or ((history_keys is None or k in history_keys) and k not in current_frame_keys)
     }
     return kept or None
 

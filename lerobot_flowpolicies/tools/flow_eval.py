@@ -99,8 +99,9 @@ def flow_endpoint_error(
                 )
             action_n += float(keep.sum())
         pred = flow.transpose(1, 2) * model.flow_scale  # (B, T_f, M, 3) metres
-        gt = batch[FLOW_DISPLACEMENTS][:, -1].float()
-        v = batch[FLOW_VALID][:, -1].float()
+        gt, v = batch[FLOW_DISPLACEMENTS].float(), batch[FLOW_VALID].float()
+        if gt.dim() == 5:  # labels with the n_obs_steps history (LeRobot's windows): the current frame's
+            gt, v = gt[:, -1], v[:, -1]
         err_sum += float(((pred - gt).norm(dim=-1) * v).sum())
         static_sum += float((gt.norm(dim=-1) * v).sum())  # error of predicting "nothing moves"
         n_valid += float(v.sum())

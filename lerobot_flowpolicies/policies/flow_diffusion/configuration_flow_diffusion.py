@@ -263,6 +263,11 @@ class FlowDiffusion3DConfig(SharedPolicyPresets, PreTrainedConfig):
         return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
 
     @property
+    def observation_current_frame_keys(self) -> tuple[str, ...]:
+        """The loss reads the flow labels of the current frame only, so their history is not loaded."""
+        return SCENE_FLOW_KEYS
+
+    @property
     def point_cloud_channels(self) -> int:
         return 6 if self.use_point_cloud_rgb else 3
 
