@@ -8,8 +8,10 @@ and replaces the text between ``<!-- name:start -->`` / ``<!-- name:end -->`` ma
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
+import shlex
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -777,6 +779,25 @@ def _rel(path: Path, start: Path) -> str:
     return Path(os.path.relpath(path, start)).as_posix()
 
 
+def fixed_steps_flag(row: dict) -> str:
+    """``--policy_train_steps=...`` when the row trained a fixed step count its protocol file does not give
+    (a count passed on the command line), else ""."""
+    from lerobot_flowpolicies.bench.extends import read_extending_json
+    from lerobot_flowpolicies.bench.presets import resolve_preset
+
+    budget = row.get("train_budget")
+    protocol = configs_root() / "protocols" / f"{row.get('preset')}.json"
+    if not (isinstance(budget, dict) and budget.get("fixed")) or not protocol.exists():
+        return ""
+    label = row.get("policy_label") or row["policy"]
+    with contextlib.suppress(FileNotFoundError, ValueError):
+        label = resolve_preset(label).train_label  # an inference-only variant trains as its parent
+    given = (read_extending_json(protocol, "protocol").get("policy_train_steps") or {}).get(label)
+    if given == row["train_steps"]:
+        return ""
+    return "--policy_train_steps=" + shlex.quote(json.dumps({label: row["train_steps"]}))
+
+
 def run_provenance_lines(rows: list[dict]) -> list[str]:
     """Per success row: the harness command that reproduces it, date, commit, machine and budget used
     (the exact record / train / eval commands are in the row's JSON under `commands`)."""
@@ -795,6 +816,9 @@ def run_provenance_lines(rows: list[dict]) -> list[str]:
                 f"--policies='[{r.get('policy_label') or r['policy']}]' --tasks='[{r['task']}]' "
                 f"--seeds='[{r['seed']}]'"
             )
+            steps_flag = fixed_steps_flag(r)
+            if steps_flag:
+                cmd += f" {steps_flag}"
             if r.get("num_threads"):
                 cmd += f" --num_threads={r['num_threads']}"
         machine = machine_label(r["machine"]) if isinstance(r["machine"], dict) else r["machine"]

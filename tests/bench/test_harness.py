@@ -1288,3 +1288,32 @@ def test_flow_error_command_measures_a_finished_3dfdp_run(smoke_bench, monkeypat
     assert row["zero_flow_epe_mm"] == pytest.approx(zero_mm, rel=1e-4)
     assert row["frames"] == len(frames)
     assert "| 3dfdp_cpu |" in (smoke_bench.results / "README.md").read_text()
+
+
+def test_a_fixed_step_count_given_on_the_command_line_is_in_the_reproducing_command():
+    """cpu.json trains 3dfdp_cpu for 30 minutes and diffusion_cpu a fixed 1,745 steps; a row that trained a
+    count its protocol does not give needs --policy_train_steps to be reproduced, an inference-only variant
+    under its parent's name."""
+    fixed = {"steps": 1348, "epochs": None, "wall_s": None, "fixed": True, "resolved_steps": 1348}
+    own = success_row(policy="3dfdp", policy_label="3dfdp_cpu", train_steps=1348, train_budget=fixed)
+    assert report.fixed_steps_flag(own) == """--policy_train_steps='{"3dfdp_cpu": 1348}'"""
+    variant = success_row(
+        policy="3dfa",
+        policy_label="3dfa_cpu_euler1",
+        train_steps=1348,
+        train_budget=fixed,
+        preset="cpu-speed",
+    )
+    assert report.fixed_steps_flag(variant) == """--policy_train_steps='{"3dfa_cpu": 1348}'"""
+    from_protocol = success_row(
+        policy="diffusion",
+        policy_label="diffusion_cpu",
+        train_steps=1745,
+        train_budget={**fixed, "steps": 1745},
+    )
+    assert report.fixed_steps_flag(from_protocol) == ""
+    walled = success_row(
+        policy="3dfdp", policy_label="3dfdp_cpu", train_steps=700, train_budget={"fixed": False}
+    )
+    assert report.fixed_steps_flag(walled) == ""
+    assert "--policy_train_steps" in report.run_provenance_lines([own])[0]
