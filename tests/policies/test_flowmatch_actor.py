@@ -996,8 +996,12 @@ def test_cpu_presets_are_valid_configs():
         200,
     )
     assert [n for n, lang in languages.items() if lang] == ["3dfa_cpu_multitask"]  # the rest are single-task
-    # the training-speed option; every row before it saw the env's full image
-    assert {n: r for n, r in resizes.items() if r} == {"3dfa_cpu_96px": [96, 96]}
+    # the training-speed options; every row before them saw the env's full image
+    assert {n: r for n, r in resizes.items() if r} == {
+        "3dfa_cpu_96px": [96, 96],
+        "3dfa_cpu_96px_nodropout": [96, 96],
+    }
+    assert dropouts["3dfa_cpu_96px_nodropout"] == (0.0, None)
 
 
 # ---------------------------------------------------------------------------------------------
