@@ -136,7 +136,8 @@ class LatencyConfig:
     batch_sizes: list[int] = field(default_factory=lambda: [1])
     warmup: int = 3
     iters: int = 20
-    # Training throughput measured at this batch size over `train_iters` optimizer steps (0 skips).
+    # Training throughput at this batch size: the median of `train_iters` interleaved rounds of one optimizer
+    # step per policy (0 skips).
     train_batch_size: int = 32
     train_iters: int = 5
     num_threads: int = 0

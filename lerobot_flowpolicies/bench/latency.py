@@ -15,7 +15,8 @@ Measured per (policy, device, batch size):
 - ``preprocess_ms_median``: the policy preprocessor on one raw env observation (point clouds from
   depth, normalisation, device transfer).
 - training throughput: samples/s of forward + backward + optimizer step (data loading included,
-  ``num_workers=0``) at ``train_batch_size``; parameter counts.
+  ``num_workers=0``) at ``train_batch_size``, the median of ``train_iters`` rounds in which every policy
+  makes one update (interleaved, like the chunks); parameter counts.
 - fraction of peak: FLOPs of one chunk and of one training sample (forward + backward), counted by
   ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention), divided by the time
   they took and by this machine's measured fp32 matmul throughput at the same thread count.
@@ -384,48 +385,70 @@ def optimizer_step(policy, optimizer, batch: dict, device: str, autocast: str | 
         policy.update()
 
 
-def train_throughput(
-    policy, pcfg, pre, meta, device: str, cfg: LatencyConfig, autocast: str | None = None
-) -> tuple[float, float]:
-    """Samples/s of full optimizer steps (dataloading from the recorded dataset included), and the FLOPs
-    of one training sample (forward + backward of the warm-up batch / its size)."""
-    import torch
-    from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
+class TrainingLoop:
+    """Full optimizer steps of one policy on its recorded dataset, data loading included (``num_workers=0``)."""
 
-    ds = LeRobotDataset(meta.repo_id, root=meta.root, delta_timestamps=resolve_delta_timestamps(pcfg, meta))
-    loader = torch.utils.data.DataLoader(
-        ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0, drop_last=False
-    )
-    optimizer = pcfg.get_optimizer_preset().build(policy.get_optim_params())
-    policy.train()
+    def __init__(self, policy, pcfg, pre, meta, device: str, cfg: LatencyConfig, autocast: str | None = None):
+        import torch
+        from lerobot.datasets import LeRobotDataset, resolve_delta_timestamps
 
-    def step(batch):
-        optimizer_step(policy, optimizer, pre(images_as_float(batch, meta.camera_keys)), device, autocast)
+        ds = LeRobotDataset(
+            meta.repo_id, root=meta.root, delta_timestamps=resolve_delta_timestamps(pcfg, meta)
+        )
+        self.loader = torch.utils.data.DataLoader(
+            ds, batch_size=cfg.train_batch_size, shuffle=True, num_workers=0, drop_last=False
+        )
+        self.policy, self.pre, self.meta, self.device, self.autocast = policy, pre, meta, device, autocast
+        self.batch_size = cfg.train_batch_size
+        self.optimizer = pcfg.get_optimizer_preset().build(policy.get_optim_params())
+        self._batches = iter(self.loader)
 
-    it = iter(loader)
-
-    def next_batch():
-        nonlocal it
+    def next_batch(self) -> dict:
         try:
-            return next(it)
+            return next(self._batches)
         except StopIteration:
-            it = iter(loader)
-            return next(it)
+            self._batches = iter(self.loader)
+            return next(self._batches)
 
-    step(next_batch())  # warm-up (allocations, lazy modules)
-    counted = next_batch()
-    counted_size = len(counted["index"]) if "index" in counted else cfg.train_batch_size
-    flops_per_sample = count_flops(lambda: step(counted)) / counted_size
-    _sync(device)
-    t0 = time.perf_counter()
-    n = 0
-    for _ in range(cfg.train_iters):
-        batch = next_batch()
-        n += len(batch["index"]) if "index" in batch else cfg.train_batch_size
-        step(batch)
-    _sync(device)
-    policy.eval()
-    return n / (time.perf_counter() - t0), flops_per_sample
+    def step(self, batch: dict) -> int:
+        """One update on ``batch``; -> its number of samples."""
+        self.policy.train()
+        optimizer_step(
+            self.policy,
+            self.optimizer,
+            self.pre(images_as_float(batch, self.meta.camera_keys)),
+            self.device,
+            self.autocast,
+        )
+        self.policy.eval()
+        return len(batch["index"]) if "index" in batch else self.batch_size
+
+    def timed_step(self) -> float:
+        """Samples/s of one update, its batch's loading included."""
+        _sync(self.device)
+        t0 = time.perf_counter()
+        n = self.step(self.next_batch())
+        _sync(self.device)
+        return n / (time.perf_counter() - t0)
+
+    def flops_per_sample(self) -> float:
+        batch = self.next_batch()
+        size = len(batch["index"]) if "index" in batch else self.batch_size
+        return count_flops(lambda: self.step(batch)) / size
+
+
+def train_throughputs(loops: list[TrainingLoop], rounds: int) -> list[float]:
+    """Median samples/s per loop over ``rounds`` rounds, one update of every loop per round in a rotating
+    order (the load's drift lands on all policies alike, as in ``measure_policies``)."""
+    for loop in loops:
+        loop.step(loop.next_batch())  # warm-up (allocations, lazy modules)
+    rates: list[list[float]] = [[] for _ in loops]
+    for r in range(rounds):
+        order = list(range(len(loops)))
+        order = order[r % len(order) :] + order[: r % len(order)]
+        for i in order:
+            rates[i].append(loops[i].timed_step())
+    return [statistics.median(x) for x in rates]
 
 
 def resolve_devices(devices: list[str]) -> list[str]:
@@ -508,12 +531,19 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
             for m in timed:
                 m.flops_per_chunk = chunk_flops(by_preset[id(m.preset)], m.batch_size, device)
         if cfg.train_iters > 0 and cfg.train_batch_size > 0:
-            for p in prepared:
-                sps, flops = train_throughput(p.policy, p.pcfg, p.pre, p.meta, device, cfg, autocast)
+            print(
+                f"latency: {cfg.train_iters} training rounds of {len(prepared)} policies on {device} ...",
+                flush=True,
+            )
+            loops = [TrainingLoop(p.policy, p.pcfg, p.pre, p.meta, device, cfg, autocast) for p in prepared]
+            rates = train_throughputs(loops, cfg.train_iters)
+            for p, loop, sps in zip(prepared, loops, rates, strict=True):
+                flops = loop.flops_per_sample() if cfg.count_flops else None
                 for m in timed:
                     if m.preset is p.preset:
                         m.train_samples_per_s, m.train_batch_size = sps, cfg.train_batch_size
-                        m.train_flops_per_sample = flops if cfg.count_flops else None
+                        m.train_flops_per_sample = flops
+            del loops
         peaks[device] = matmul_peak_gflops(device) if cfg.count_flops else None
         measured += timed
         del prepared

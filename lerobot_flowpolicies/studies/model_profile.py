@@ -207,10 +207,10 @@ def main(argv=None):
         }
         if args.train_steps > 0:
             entry["train_step"] = train_step_parts(prep, cfg, args.train_steps)
-            flops_cfg = LatencyConfig(train_batch_size=args.train_batch_size, train_iters=0)
-            _, flops_sample = lat.train_throughput(
-                prep.policy, prep.pcfg, prep.pre, prep.meta, "cpu", flops_cfg
-            )
+            flops_cfg = LatencyConfig(train_batch_size=args.train_batch_size)
+            loop = lat.TrainingLoop(prep.policy, prep.pcfg, prep.pre, prep.meta, "cpu", flops_cfg)
+            loop.step(loop.next_batch())  # warm-up, as before the count
+            flops_sample = loop.flops_per_sample()
             entry["train_flops_per_sample"] = round(flops_sample)
             entry["train_fraction_of_peak"] = lat.fraction_of_peak(
                 flops_sample, 1 / entry["train_step"]["samples_per_s"], peak

@@ -98,3 +98,37 @@ def test_latency_cli_writes_rows_with_speedups_against_the_reference(tmp_path):
     assert ref["speedup"] == 1.0 and len(ours["chunk_ms_all"]) == 3
     assert ours["baseline_chunk_ms_median"] == ref["chunk_ms_median"]
     assert ours["speedup"] == pytest.approx(ref["chunk_ms_median"] / ours["chunk_ms_median"], rel=1e-3)
+
+
+def test_training_rounds_interleave_the_policies():
+    """Each round makes one update of every policy, in a rotating order; the rate is the median of the rounds."""
+    from lerobot_flowpolicies.bench.latency import train_throughputs
+
+    calls = []
+
+    class Loop:
+        def __init__(self, name, rates):
+            self.name, self.rates = name, list(rates)
+
+        def next_batch(self):
+            return None
+
+        def step(self, batch):
+            calls.append(("warm-up", self.name))
+
+        def timed_step(self):
+            calls.append(("timed", self.name))
+            return self.rates.pop(0)
+
+    loops = [Loop("a", [10.0, 1.0, 12.0]), Loop("b", [5.0, 6.0, 100.0])]
+    assert train_throughputs(loops, rounds=3) == [10.0, 6.0]
+    assert calls == [
+        ("warm-up", "a"),
+        ("warm-up", "b"),
+        ("timed", "a"),
+        ("timed", "b"),
+        ("timed", "b"),
+        ("timed", "a"),
+        ("timed", "a"),
+        ("timed", "b"),
+    ]
