@@ -5,9 +5,10 @@ set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$REPO"
 
-# Headless MuJoCo rendering (EGL, Mesa software) and FFmpeg for LeRobot's video decoding (torchcodec).
+# Headless MuJoCo rendering (EGL, Mesa software), FFmpeg for LeRobot's video decoding (torchcodec) and
+# tcmalloc, which the harness preloads into the processes it starts (bench/allocator.py).
 need_apt=()
-for pkg in ffmpeg libegl1 libgl1-mesa-dri libglib2.0-0; do
+for pkg in ffmpeg libegl1 libgl1-mesa-dri libglib2.0-0 libtcmalloc-minimal4; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -21,6 +21,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from lerobot_flowpolicies.bench.allocator import reexec_with, resolve_allocator
 from lerobot_flowpolicies.bench.configs import (
     FlowErrorConfig,
     LatencyConfig,
@@ -97,6 +98,8 @@ def cmd_latency(args: list[str]) -> int:
     from lerobot_flowpolicies.bench.latency import run_latency
 
     cfg = _parse(LatencyConfig, args)
+    # the allocator is chosen at process start: restart under it, so all policies share it
+    reexec_with(resolve_allocator(cfg.allocator), ["-m", "lerobot_flowpolicies.bench.cli", "latency", *args])
     run_latency(cfg)
     return 0
 

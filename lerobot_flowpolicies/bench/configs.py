@@ -73,6 +73,9 @@ class RunConfig:
     device: str = "cpu"
     # Threads per subprocess (OMP/MKL/torch); 0 leaves the libraries' default.
     num_threads: int = 0
+    # malloc of the subprocesses: auto (tcmalloc when installed), tcmalloc (required) or system.
+    # Speed only, the numbers are bit-identical (bench/allocator.py); the row records which one ran.
+    allocator: str = "auto"
     results_dir: Path = REPO_ROOT / "docs" / "results"
     # Datasets, checkpoints, eval outputs and logs (reused on resume).
     work_dir: Path = REPO_ROOT / "outputs" / "bench"
@@ -146,6 +149,9 @@ class LatencyConfig:
     count_flops: bool = True
     # off | auto | bf16: bf16 autocast where the CPU reports native bf16 (auto), or an error where not (bf16).
     autocast: str = "off"
+    # auto | tcmalloc | system: the process restarts itself with tcmalloc preloaded (bench/allocator.py),
+    # so every policy of the run is timed under the same malloc
+    allocator: str = "auto"
     results_dir: Path = REPO_ROOT / "docs" / "results" / "latency"
     work_dir: Path = REPO_ROOT / "outputs" / "bench"
     seed: int = 0

@@ -36,6 +36,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from lerobot_flowpolicies.bench.allocator import loaded_allocator
 from lerobot_flowpolicies.bench.configs import LatencyConfig, RunConfig
 from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions
 from lerobot_flowpolicies.bench.presets import PRESET_DIR, PolicyPreset, resolve_preset, select_input_features
@@ -605,6 +606,7 @@ def run_latency(cfg: LatencyConfig) -> list[dict]:
                 )
             ),
             "autocast": autocast,
+            "allocator": loaded_allocator(),
             "cpu_bf16": bf16_support if m.device == "cpu" else None,
             "warmup": cfg.warmup,
             "iters": cfg.iters,
@@ -658,6 +660,7 @@ def _cli_of(cfg: LatencyConfig) -> list[str]:
         "train_iters",
         "num_threads",
         "autocast",
+        "allocator",
     ):
         v = getattr(cfg, name)
         out.append(f"--{name}={json.dumps(v) if isinstance(v, list) else v}")

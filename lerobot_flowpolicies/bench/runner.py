@@ -34,6 +34,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_flowpolicies.bench.allocator import describe, resolve_allocator, with_preload
 from lerobot_flowpolicies.bench.configs import RunConfig
 from lerobot_flowpolicies.bench.machine import git_commit, machine_info, package_versions, repo_relative
 from lerobot_flowpolicies.bench.presets import PolicyPreset, cli_value, resolve_preset, select_input_features
@@ -265,7 +266,8 @@ class Bench:
         self.cfg = cfg
         self.work = Path(cfg.work_dir)
         self.results_dir = Path(cfg.results_dir)
-        self.env = child_env(cfg.num_threads)
+        self.allocator_library = resolve_allocator(cfg.allocator)
+        self.env = with_preload(child_env(cfg.num_threads), self.allocator_library)
         self.show_progress = show_progress
 
     # -- helpers -------------------------------------------------------------------------------
@@ -962,6 +964,7 @@ class Bench:
             "videos": [repo_relative(p) for p in overall.get("video_paths", [])][:3],
             "device": self.cfg.device,
             "num_threads": self.cfg.num_threads or None,
+            "allocator": describe(self.allocator_library),
             "protocol_key": _jsonable(self.protocol_key(run)),
             # the training's commit: a --force re-run that reuses a finished training must not relabel it
             "commit": outcome.commit or eval_commit,

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from lerobot_flowpolicies.bench.allocator import find_tcmalloc
 from lerobot_flowpolicies.bench.configs import LatencyConfig
 from lerobot_flowpolicies.bench.latency import Prepared, measure_policies
 from lerobot_flowpolicies.bench.machine import REPO_ROOT
@@ -98,6 +99,10 @@ def test_latency_cli_writes_rows_with_speedups_against_the_reference(tmp_path):
     assert ref["speedup"] == 1.0 and len(ours["chunk_ms_all"]) == 3
     assert ours["baseline_chunk_ms_median"] == ref["chunk_ms_median"]
     assert ours["speedup"] == pytest.approx(ref["chunk_ms_median"] / ours["chunk_ms_median"], rel=1e-3)
+    # the CLI restarted itself under tcmalloc where it is installed (--allocator=auto), both policies alike
+    expected = "tcmalloc" if find_tcmalloc() else "system"
+    assert ours["allocator"] == ref["allocator"] == expected
+    assert "--allocator=auto" in ours["command"]
 
 
 def test_training_rounds_interleave_the_policies():
