@@ -23,9 +23,12 @@ def prepare_process(num_threads: int = 1) -> None:
 def study_command(module: str, argv: list[str] | None) -> str:
     """The command a report says it came from, ready for a shell: ``python -m <module> <args>``.
 
-    ``argv`` None is a run from the command line (``main()``), whose flags are ``sys.argv[1:]``."""
+    ``argv`` None is a run from the command line (``main()``), whose flags are ``sys.argv[1:]``; an
+    ``LD_PRELOAD`` of the process comes first, as a shell would take it."""
     args = sys.argv[1:] if argv is None else argv
-    return shlex.join(["python", "-m", module, *args])
+    # a preloaded library (the allocator, bench/allocator.py) changes the timings: the command keeps it
+    preload = [f"LD_PRELOAD={os.environ['LD_PRELOAD']}"] if os.environ.get("LD_PRELOAD") else []
+    return shlex.join([*preload, "python", "-m", module, *args])
 
 
 def print_report(report: dict, out: str | Path | None = None) -> None:

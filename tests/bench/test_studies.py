@@ -319,6 +319,7 @@ def test_flow_label_accuracy_summarises_the_label_errors_of_the_first_episodes(m
 def test_a_studys_command_and_report(tmp_path, capsys, monkeypatch):
     from lerobot_flowpolicies.studies.entry import print_report, study_command
 
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
     assert study_command("m", ["--a=1", "--b"]) == "python -m m --a=1 --b"
     assert study_command("m", []) == "python -m m"
     # a shell must get the flags back as they were given (';' and spaces included)
@@ -331,6 +332,9 @@ def test_a_studys_command_and_report(tmp_path, capsys, monkeypatch):
         study_command("lerobot_flowpolicies.studies.x", None)
         == "python -m lerobot_flowpolicies.studies.x --rounds=5"
     )
+    # timed under a preloaded allocator: the command says so
+    monkeypatch.setenv("LD_PRELOAD", "/usr/lib/libtcmalloc_minimal.so.4")
+    assert study_command("m", ["--a=1"]) == "LD_PRELOAD=/usr/lib/libtcmalloc_minimal.so.4 python -m m --a=1"
     print_report({"a": 1, "p": Path("q")}, tmp_path / "sub" / "r.json")
     assert json.loads(capsys.readouterr().out) == {"a": 1, "p": "q"}
     assert json.loads((tmp_path / "sub" / "r.json").read_text()) == {"a": 1, "p": "q"}
