@@ -238,9 +238,12 @@ def provenance_lines(rows: list[dict]) -> list[str]:
         dates = sorted({str(m.get("created", ""))[:10] for m in members if m.get("created")})
         commits = sorted({str(m.get("commit", ""))[:10] for m in members})
         names = ", ".join(sorted({_policy_name(m) for m in members}))
+        # the malloc changes timings, not numbers: said where it was not the system's (bench/allocator.py)
+        allocators = sorted({str(m["allocator"]).split(" (")[0] for m in members if m.get("allocator")})
+        under = f", under {' and '.join(allocators)}" if allocators and allocators != ["system"] else ""
         lines.append(
             f"- {names}: measured {', '.join(dates) or 'on an unknown date'} at commit "
-            f"{', '.join(commits)} with `{cmd}`"
+            f"{', '.join(commits)}{under} with `{cmd}`"
         )
     return lines
 

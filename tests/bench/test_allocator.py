@@ -116,3 +116,21 @@ def test_training_under_tcmalloc_gives_the_same_bits():
     assert outputs["system"][0] == "system" and outputs["tcmalloc"][0] == "tcmalloc"
     assert outputs["system"][1] == outputs["tcmalloc"][1]
     assert len(outputs["system"][1]) == len(hashlib.sha256().hexdigest())
+
+
+def test_the_report_says_which_allocator_timed_a_row():
+    from lerobot_flowpolicies.bench.report import provenance_lines
+
+    def row(policy, allocator=None):
+        r = {"policy": policy, "command": f"flowpolicies-bench latency --policies=[{policy}]"}
+        r.update({"created": "2026-12-21T10:44:42+00:00", "commit": "63c5a1d76c0"})
+        return {**r, "allocator": allocator} if allocator else r
+
+    (ours,) = provenance_lines([row("a", "tcmalloc")])
+    assert ours == (
+        "- a: measured 2026-12-21 at commit 63c5a1d76c, under tcmalloc with `flowpolicies-bench latency --policies=[a]`"
+    )
+    # the system malloc, and rows from before the field existed, say nothing
+    assert ", under" not in provenance_lines([row("b", "system")])[0]
+    assert ", under" not in provenance_lines([row("c")])[0]
+    assert "under tcmalloc" in provenance_lines([row("d", "tcmalloc (/usr/lib/libtcmalloc_minimal.so.4)")])[0]
