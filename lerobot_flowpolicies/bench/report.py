@@ -484,6 +484,81 @@ def group_tables(success: list[dict], protocols_dir: Path | None = PROTOCOLS_DIR
     return "\n".join(out) + ("\n" if out else "")
 
 
+def _raw_parent(path: Path) -> str | None:
+    """The ``extends`` a JSON file names itself (not its chain's), None when absent or unreadable."""
+    try:
+        parent = json.loads(path.read_text()).get("extends")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return parent if isinstance(parent, str) else None
+
+
+def multitask_tables(success: list[dict], protocols_dir: Path | None = PROTOCOLS_DIR) -> str:
+    """Each multitask protocol's rows next to the single-task rows they are meant to replace.
+
+    The counterpart is read from the shipped files, never typed: the multitask preset's parent
+    (``3dfa_cpu_multitask`` extends ``3dfa_cpu``) in the protocol the multitask one extends (``cpu``), on
+    the same task and seed. The parent's steps are per task; the multitask policy's are its one training's.
+    """
+    if protocols_dir is None:
+        return ""
+    policies_dir = Path(protocols_dir).parent / "policies"
+    out = []
+    for (preset, env), group in success_groups(success).items():
+        multi = [r for r in group if r.get("train_tasks")]
+        if not multi:
+            continue
+        base_protocol = _raw_parent(Path(protocols_dir) / f"{preset}.json")
+        for label in sorted({_label(r) for r in multi}):
+            parent = _raw_parent(policies_dir / f"{label}.json")
+            rows = sorted((r for r in multi if _label(r) == label), key=lambda r: (r["task"], r["seed"]))
+            singles = {
+                (r["task"], r["seed"]): r
+                for r in success
+                if r["preset"] == base_protocol
+                and r["env"] == env
+                and _label(r) == parent
+                and not r.get("train_tasks")
+            }
+            trained_on = ", ".join(rows[0]["train_tasks"])
+            out.append(
+                f"**Protocol `{preset}`: one `{label}` policy trained on {trained_on} together, against one "
+                f"`{parent}` policy per task (protocol `{base_protocol}`)**: success rate (%) of the final "
+                f"checkpoint, {_episodes(rows)} eval episodes per run.\n"
+            )
+            out.append(
+                f"| task | seed | {label} (%) | its steps (all tasks) | {parent} (%) | its steps (this task) | "
+                "difference (points) |"
+            )
+            out.append("|---|---|---|---|---|---|---|")
+            diffs = []
+            for r in rows:
+                single = singles.get((r["task"], r["seed"]))
+                if single is None:
+                    cells = ["–", "–", "–"]
+                else:
+                    diff = 100 * (r["success_rate"] - single["success_rate"])
+                    diffs.append(diff)
+                    cells = [
+                        f"{100 * single['success_rate']:.1f}",
+                        str(single["train_steps"]),
+                        f"{diff:+.1f}",
+                    ]
+                out.append(
+                    f"| {r['task']} | {r['seed']} | {100 * r['success_rate']:.1f} | {r['train_steps']} | "
+                    + " | ".join(cells)
+                    + " |"
+                )
+            if diffs and len(diffs) == len(rows):
+                multi_mean = 100 * statistics.fmean(r["success_rate"] for r in rows)
+                out.append(
+                    f"| mean | | {multi_mean:.1f} | | {multi_mean - statistics.fmean(diffs):.1f} | | "
+                    f"{statistics.fmean(diffs):+.1f} |"
+                )
+            out.append("")
+    return "\n".join(out) + ("\n" if out else "")
+
+
 def expert_seeds_line(rows: list[dict], tasks: list[str]) -> str:
     """How many seeds each task's scripted expert took for its accepted demos (a seed whose episode fails is
     skipped, so a weak expert shows as more seeds than demos)."""
@@ -911,6 +986,7 @@ def results_section(
         GENERATED_NOTE,
         "",
         group_tables(success, protocols_dir),
+        *filter(None, [multitask_tables(success, protocols_dir)]),
         success_tables(success),
         *run_provenance_lines(success),
         *flow_error_lines(flow_errors or []),

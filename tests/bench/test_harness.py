@@ -1063,6 +1063,61 @@ def test_breadth_protocol_is_reported_by_difficulty_group_next_to_the_papers_fig
     )
 
 
+def test_multitask_rows_are_tabled_against_the_parent_presets_single_task_rows(tmp_path):
+    configs = tmp_path / "configs"
+    protocols, policies, results = configs / "protocols", configs / "policies", tmp_path / "results"
+    policies.mkdir(parents=True)
+    (policies / "3dfa_cpu_multitask.json").write_text(
+        json.dumps({"extends": "3dfa_cpu", "use_language": True})
+    )
+    _protocol(protocols, "cpu", ["button-press-v3", "drawer-open-v3"])
+    (protocols / "cpu-multitask-3dfa.json").write_text(json.dumps({"extends": "cpu", "multitask": True}))
+    tasks = ["button-press-v3", "drawer-open-v3"]
+    for task, multi, single, steps in (
+        ("button-press-v3", 0.7, 0.84, 1910),
+        ("drawer-open-v3", 1.0, 0.9, 1802),
+    ):
+        common = dict(policy="3dfa", task=task)
+        write_result(
+            success_row(**common, policy_label="3dfa_cpu", success_rate=single, train_steps=steps),
+            results / f"cpu__3dfa_cpu__{task}.json",
+        )
+        write_result(
+            success_row(
+                **common,
+                policy_label="3dfa_cpu_multitask",
+                preset="cpu-multitask-3dfa",
+                success_rate=multi,
+                train_steps=3712,
+                train_tasks=tasks,
+            ),
+            results / f"cpu-multitask-3dfa__3dfa_cpu_multitask__{task}.json",
+        )
+    # a single-task row of another protocol is not the counterpart
+    write_result(
+        success_row(
+            policy="3dfa",
+            policy_label="3dfa_cpu",
+            preset="cpu-speed",
+            task="button-press-v3",
+            success_rate=0.0,
+        ),
+        results / "cpu-speed__3dfa_cpu__button-press-v3.json",
+    )
+    text = report.multitask_tables(load_results(results, "success"), protocols)
+    assert (
+        "one `3dfa_cpu_multitask` policy trained on button-press-v3, drawer-open-v3 together, against one "
+        "`3dfa_cpu` policy per task (protocol `cpu`)"
+    ) in text
+    assert "| button-press-v3 | 0 | 70.0 | 3712 | 84.0 | 1910 | -14.0 |" in text
+    assert "| drawer-open-v3 | 0 | 100.0 | 3712 | 90.0 | 1802 | +10.0 |" in text
+    assert "| mean | | 85.0 | | 87.0 | | -2.0 |" in text
+    assert report.multitask_tables(load_results(results, "success"), None) == ""
+    (results / "cpu__3dfa_cpu__drawer-open-v3.json").unlink()  # no counterpart: no invented figure
+    text = report.multitask_tables(load_results(results, "success"), protocols)
+    assert "| drawer-open-v3 | 0 | 100.0 | 3712 | – | – | – |" in text and "| mean |" not in text
+
+
 def test_plots_put_ablations_in_their_own_figure_and_drop_stale_files(tmp_path):
     results, protocols = tmp_path / "results", tmp_path / "protocols"
     _hand_made_results(results)
