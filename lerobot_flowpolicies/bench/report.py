@@ -889,9 +889,11 @@ def run_provenance_lines(rows: list[dict]) -> list[str]:
             if quick.get("wall_s") is not None and not quick.get("reused"):
                 total = f", {float(quick['wall_s']):.0f} s end to end"
         else:
+            # a multitask row comes from one training on every task it learned: its command runs them all
+            tasks = ",".join(r.get("train_tasks") or [r["task"]])
             cmd = (
                 f"flowpolicies-bench run --config_path=configs/protocols/{r.get('preset')}.json "
-                f"--policies='[{r.get('policy_label') or r['policy']}]' --tasks='[{r['task']}]' "
+                f"--policies='[{r.get('policy_label') or r['policy']}]' --tasks='[{tasks}]' "
                 f"--seeds='[{r['seed']}]'"
             )
             steps_flag = fixed_steps_flag(r)

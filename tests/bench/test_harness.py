@@ -1113,6 +1113,10 @@ def test_multitask_rows_are_tabled_against_the_parent_presets_single_task_rows(t
     assert "| drawer-open-v3 | 0 | 100.0 | 3712 | 90.0 | 1802 | +10.0 |" in text
     assert "| mean | | 85.0 | | 87.0 | | -2.0 |" in text
     assert report.multitask_tables(load_results(results, "success"), None) == ""
+    provenance = "\n".join(report.run_provenance_lines(load_results(results, "success")))
+    # one training made both rows: the reproducing command names every task it learned, not the row's alone
+    assert "--policies='[3dfa_cpu_multitask]' --tasks='[button-press-v3,drawer-open-v3]'" in provenance
+    assert "--policies='[3dfa_cpu]' --tasks='[button-press-v3]'" in provenance
     (results / "cpu__3dfa_cpu__drawer-open-v3.json").unlink()  # no counterpart: no invented figure
     text = report.multitask_tables(load_results(results, "success"), protocols)
     assert "| drawer-open-v3 | 0 | 100.0 | 3712 | – | – | – |" in text and "| mean |" not in text
