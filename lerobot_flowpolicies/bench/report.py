@@ -531,14 +531,14 @@ def multitask_tables(success: list[dict], protocols_dir: Path | None = PROTOCOLS
                 "difference (points) |"
             )
             out.append("|---|---|---|---|---|---|---|")
-            diffs = []
+            matched = []
             for r in rows:
                 single = singles.get((r["task"], r["seed"]))
                 if single is None:
                     cells = ["–", "–", "–"]
                 else:
                     diff = 100 * (r["success_rate"] - single["success_rate"])
-                    diffs.append(diff)
+                    matched.append(single)
                     cells = [
                         f"{100 * single['success_rate']:.1f}",
                         str(single["train_steps"]),
@@ -549,11 +549,11 @@ def multitask_tables(success: list[dict], protocols_dir: Path | None = PROTOCOLS
                     + " | ".join(cells)
                     + " |"
                 )
-            if diffs and len(diffs) == len(rows):
+            if len(matched) == len(rows):
                 multi_mean = 100 * statistics.fmean(r["success_rate"] for r in rows)
+                single_mean = 100 * statistics.fmean(r["success_rate"] for r in matched)
                 out.append(
-                    f"| mean | | {multi_mean:.1f} | | {multi_mean - statistics.fmean(diffs):.1f} | | "
-                    f"{statistics.fmean(diffs):+.1f} |"
+                    f"| mean | | {multi_mean:.1f} | | {single_mean:.1f} | | {multi_mean - single_mean:+.1f} |"
                 )
             out.append("")
     return "\n".join(out) + ("\n" if out else "")
