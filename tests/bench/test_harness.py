@@ -376,6 +376,15 @@ def test_shipped_protocols_parse_and_their_env_args_and_presets_resolve():
                 4,
                 0.3,
             )
+        if path.stem == "cpu-aloha-ee-continuous-dart-deltas-steady":  # deltas' training, steady's filters
+            steady = _parse(
+                RunConfig, [f"--config_path={path.with_name('cpu-aloha-ee-continuous-dart-steady.json')}"]
+            )
+            deltas = _parse(
+                RunConfig, [f"--config_path={path.with_name('cpu-aloha-ee-continuous-dart-deltas.json')}"]
+            )
+            assert cfg.eval_args == steady.eval_args and cfg.policies == ["3dfa_cpu_fpn4_deltas"]
+            assert cfg.policy_train_steps == deltas.policy_train_steps == {"3dfa_cpu_fpn4_deltas": 5113}
         if (
             path.stem == "cpu-aloha-ee-continuous-dart-baselines"
         ):  # LeRobot's policies on the 3dfa rows' demos
