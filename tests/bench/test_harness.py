@@ -1385,3 +1385,24 @@ def test_a_fixed_step_count_given_on_the_command_line_is_in_the_reproducing_comm
     )
     assert report.fixed_steps_flag(walled) == ""
     assert "--policy_train_steps" in report.run_provenance_lines([own])[0]
+
+
+def test_a_row_is_dirty_for_edited_code_but_not_for_the_results_pages_the_harness_rewrites(tmp_path):
+    from lerobot_flowpolicies.bench.machine import git_commit
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "README.md").write_text("table\n")
+    (tmp_path / "model.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    sha = git_commit(tmp_path)
+    assert re.fullmatch(r"[0-9a-f]{40}", sha)
+    (tmp_path / "docs" / "results" / "README.md").write_text("regenerated table\n")
+    (tmp_path / "docs" / "results" / "new_row.json").write_text("{}\n")
+    assert git_commit(tmp_path) == sha
+    (tmp_path / "model.py").write_text("x = 2\n")
+    assert git_commit(tmp_path) == f"{sha}-dirty"
