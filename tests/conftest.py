@@ -1,13 +1,16 @@
 """Shared fixtures: tests record their own small datasets; nothing touches the Hub."""
 
 import atexit
+import contextlib
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -80,17 +83,54 @@ TWO_STEP_TRAIN_ARGS = [
 
 
 def run_cli(args: list[str], timeout: float = 900, check: bool = True, env: dict | None = None):
-    """Run one of the installed console scripts (lerobot-train, flowpolicies-record, ...) as users do."""
+    """Run one of the installed console scripts (lerobot-train, flowpolicies-record, ...) as users do.
+
+    The command gets a process group of its own, and a timeout ends the whole group: a launcher
+    (`accelerate launch`) that hangs would otherwise leave its ranks running after the test failed.
+    """
     cmd = [str(BIN / args[0]), *args[1:]]
-    proc = subprocess.run(
-        cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **(env or {})},
+        start_new_session=True,
     )
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        end_process_group(proc)
+        stdout, stderr = proc.communicate()
+        raise AssertionError(
+            f"{' '.join(cmd)} still running after {timeout:.0f} s; its process group was ended\n"
+            f"--- stdout ---\n{stdout[-4000:]}\n--- stderr ---\n{stderr[-8000:]}"
+        ) from None
+    end_process_group(proc)  # whatever it started and left behind
     if check and proc.returncode != 0:
         raise AssertionError(
-            f"{' '.join(cmd)} exited {proc.returncode}\n--- stdout ---\n{proc.stdout[-4000:]}\n"
-            f"--- stderr ---\n{proc.stderr[-8000:]}"
+            f"{' '.join(cmd)} exited {proc.returncode}\n--- stdout ---\n{stdout[-4000:]}\n"
+            f"--- stderr ---\n{stderr[-8000:]}"
         )
-    return proc
+    return subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
+
+
+def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """SIGTERM every process left in ``proc``'s group, then SIGKILL those still there after ``grace`` s."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:  # nothing left in the group
+        return
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline:
+        proc.poll()  # reap the leader, so that a dead one does not keep the group alive
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
 
 
 def eval_one_episode(
