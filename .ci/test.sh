@@ -11,7 +11,7 @@ source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
 PYTEST=(.venv/bin/python -m pytest -p no:cacheprovider -q -rs)
 [ $# -eq 0 ] || exec "${PYTEST[@]}" -n auto --dist loadgroup "$@"
-# The two-process DDP tests run alone after the rest: beside another worker's tests a DDP launch has hung
-# twice in four runs (one rank gone, the other waiting in its first collective).
+# The two-process DDP tests run alone after the rest: each launch wants both cores. (Beside other work a
+# rank used to hang at exit in gloo's teardown; lerobot_patches.install_ddp_teardown_patch fixes that.)
 "${PYTEST[@]}" -n auto --dist loadgroup tests --ignore=tests/production/test_accelerate.py
 exec "${PYTEST[@]}" tests/production/test_accelerate.py

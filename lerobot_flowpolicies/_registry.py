@@ -29,6 +29,7 @@ def register_all() -> None:
     lerobot_patches.install_resume_rng_patch()
     lerobot_patches.install_history_keys_patch()
     lerobot_patches.install_pandas_array_patch()
+    lerobot_patches.install_ddp_teardown_patch()
     install_flow_renderer(render_policy_flow)
 
 

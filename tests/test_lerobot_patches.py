@@ -172,3 +172,33 @@ def test_3dfdp_reads_the_flow_labels_of_the_current_frame_only(metaworld_dataset
         for key in SCENE_FLOW_KEYS:
             assert torch.equal(a[key], b[key][-1]), key
         assert torch.equal(a[OBS_POINT_CLOUD], b[OBS_POINT_CLOUD])
+
+
+DDP_TEARDOWN = """
+import os, sys, torch, torch.distributed as dist
+import lerobot_flowpolicies  # installs the patches
+from lerobot_flowpolicies.integration import lerobot_patches as patches
+dist.init_process_group("gloo", init_method="tcp://127.0.0.1:" + sys.argv[1], rank=0, world_size=1)
+model = torch.nn.parallel.DistributedDataParallel(torch.nn.Linear(4, 2))
+model(torch.ones(3, 4)).sum().backward()  # one all-reduce through the Reducer
+group = dist.group.WORLD
+dist.destroy_process_group()  # what accelerate's end_training calls
+assert not dist.is_initialized()
+assert len(patches._KEPT_PROCESS_GROUPS) == 1 and patches._KEPT_PROCESS_GROUPS[0] is group
+del model, group  # the Reducer goes first; the group lives on in the kept list until exit
+print("ok", flush=True)
+"""
+
+
+def test_a_destroyed_default_group_outlives_the_ddp_reducer_until_exit():
+    """The gloo teardown fix (lerobot_patches): destroying the default group keeps it until the exit
+    handlers, so freeing a DDP model never runs the group's destructor under the GIL; the process exits."""
+    import subprocess
+    import sys
+
+    from tests.conftest import free_port
+
+    proc = subprocess.run(
+        [sys.executable, "-c", DDP_TEARDOWN, str(free_port())], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-4000:]

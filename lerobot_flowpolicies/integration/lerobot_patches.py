@@ -1,4 +1,4 @@
-"""Four fixes for LeRobot 0.6.1 and `datasets`, installed on plugin import (each can be switched off).
+"""Five fixes for LeRobot 0.6.1, `datasets` and CPU DDP, installed on plugin import (each can be switched off).
 
 Dataset reader speed: LeRobot formats every parquet row through `hf_transform_to_torch`, which
 turns Arrow data into Python lists and then into tensors, and with delta timestamps
@@ -14,12 +14,14 @@ pandas with our multi-dimensional columns (three upstream `datasets` bugs, one f
 `install_pandas_array_patch`.
 
 Exact resume: see `install_resume_rng_patch`. Per-key observation history: see
-`install_history_keys_patch`. The patch that lets LeRobot's async-inference server serve our types is the
+`install_history_keys_patch`. A two-process CPU training that hangs after its last step: see
+`install_ddp_teardown_patch`. The patch that lets LeRobot's async-inference server serve our types is the
 deploy layer's own (`deploy/policy_server.py`, installed by `flowpolicies-policy-server`).
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 
 import torch
@@ -226,3 +228,46 @@ def install_pandas_array_patch() -> bool:
         and hasattr(array_cls, "__arrow_array__")
         and _flowpolicies_startup.concat_keeps_rows(array_cls)
     )
+
+
+# --- CPU DDP: a rank that hangs after its last step (gloo teardown) ----------------------------------
+# At the end of `lerobot-train`, accelerate's `end_training` destroys the default process group, which
+# leaves the DDP wrapper's C++ Reducer as the group's last owner. When `train()` returns and the wrapper
+# is freed, the Reducer's destructor (bound without releasing the GIL) runs ProcessGroupGloo's, which
+# joins gloo's worker threads; a worker still releasing its last collective's tensors waits for the GIL
+# to drop their Python objects, and the main thread holds it: the rank never exits and the launcher
+# waits for it (py-spy of a hung rank: the main thread in `thread::join` under `~ProcessGroupGloo` under
+# `~Reducer`, a gloo thread in `gil_scoped_acquire` under `decref`). A busy box delays the worker often
+# enough to hit it. The fix keeps a Python reference to every default group that is destroyed, until
+# the interpreter's exit handlers run: the last owner is then the Python object, whose binding releases
+# the GIL while the group is torn down. Nothing else changes: the group is out of torch's registry as
+# before, only its threads live until exit.
+_ORIGINAL_DESTROY_PROCESS_GROUP = None
+_KEPT_PROCESS_GROUPS: list = []  # destroyed default groups, released at exit
+
+
+def _destroy_process_group_keeping_it(group=None):
+    import torch.distributed as dist
+
+    if group is None and dist.is_initialized():
+        if not _KEPT_PROCESS_GROUPS:
+            atexit.register(_KEPT_PROCESS_GROUPS.clear)  # at exit, while the interpreter is still whole
+        _KEPT_PROCESS_GROUPS.append(dist.group.WORLD)
+    return _ORIGINAL_DESTROY_PROCESS_GROUP(group)
+
+
+def install_ddp_teardown_patch() -> bool:
+    """Idempotent; returns whether the fix is active. FLOWPOLICIES_DISABLE_DDP_TEARDOWN_PATCH=1 keeps torch's.
+
+    Rebinds `torch.distributed.destroy_process_group`, the name accelerate calls at the end of training.
+    """
+    global _ORIGINAL_DESTROY_PROCESS_GROUP
+    if (
+        os.environ.get("FLOWPOLICIES_DISABLE_DDP_TEARDOWN_PATCH") == "1"
+        or not torch.distributed.is_available()
+    ):
+        return False
+    if torch.distributed.destroy_process_group is not _destroy_process_group_keeping_it:
+        _ORIGINAL_DESTROY_PROCESS_GROUP = torch.distributed.destroy_process_group
+        torch.distributed.destroy_process_group = _destroy_process_group_keeping_it
+    return True
