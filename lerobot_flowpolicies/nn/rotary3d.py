@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_flowpolicies.nn.fused_linear import cached_concatenated_weights, concatenated_weights
+
 
 class RotaryPositionEncoding3D(nn.Module):
     """xyz (B, N, 3) -> code (cos, signed sin), each (B, N, d_model), laid out per head (module docstring).
@@ -106,6 +108,9 @@ class RotaryMultiheadAttention(nn.Module):
     # instead of two or three: the same weights, the same outputs, fewer calls on CPU, where these
     # 120-wide GEMMs are call-overhead bound (docs/speed.md). False: one Linear per projection.
     fuse_projections: bool = True
+    # Without autograd (inference), the concatenated weights are kept until a weight changes, instead of
+    # being concatenated again in every call (~1 ms of a 3dfa denoising pass on CPU). Same bytes.
+    cache_fused_weights: bool = True
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0):
         super().__init__()
@@ -175,8 +180,10 @@ class RotaryMultiheadAttention(nn.Module):
 
     def _projections(self, x: Tensor, layers: tuple[nn.Linear, ...]) -> tuple[Tensor, ...]:
         """``tuple(layer(x) for layer in layers)`` as one GEMM (gradients reach each layer's own weights)."""
-        weight = torch.cat([layer.weight for layer in layers])
-        bias = torch.cat([layer.bias for layer in layers])
+        if torch.is_grad_enabled() or not self.cache_fused_weights:
+            weight, bias = concatenated_weights(list(layers))
+        else:
+            weight, bias = cached_concatenated_weights(self, f"_fused_cache_{len(layers)}", list(layers))
         return F.linear(x, weight, bias).split([layer.out_features for layer in layers], dim=-1)
 
     def _heads(self, x: Tensor) -> Tensor:
@@ -309,6 +316,10 @@ class RotaryTransformer(nn.Module):
         """
         if num_outputs is not None and not self.is_self:
             raise ValueError("num_outputs is for self-attention stacks (is_self=True)")
+        if padding_mask is not None and not padding_mask.any():
+            # nothing to mask: attention without a mask gives the same bytes, and its CPU kernel is
+            # ~40% faster at the sizes of a 3dfa denoising pass
+            padding_mask = None
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             x = layer(

@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from lerobot_flowpolicies.nn.fused_linear import cached_concatenated_weights
+
 
 class SinusoidalPosEmb(nn.Module):
     def __init__(self, dim: int):
@@ -161,13 +163,6 @@ class ConditionalUnet1d(nn.Module):
     def _films(self, cond: Tensor) -> list[Tensor]:
         """``[block.film(cond) for block in self._residual_blocks()]`` as one Mish and one GEMM."""
         linears = [block.film[1] for block in self._residual_blocks()]
-        params = [t for lin in linears for t in (lin.weight, lin.bias)]
-        key = tuple((t.data_ptr(), t._version, t.device, t.dtype) for t in params)
-        cache = self.__dict__.get("_film_cache")
-        if cache is None or cache[0] != key:
-            weight = torch.cat([lin.weight for lin in linears]).detach()
-            bias = torch.cat([lin.bias for lin in linears]).detach()
-            cache = (key, weight, bias)
-            self.__dict__["_film_cache"] = cache  # a plain attribute: not a parameter, not in the state dict
-        out = torch.nn.functional.linear(torch.nn.functional.mish(cond), cache[1], cache[2])
+        weight, bias = cached_concatenated_weights(self, "_film_cache", linears)
+        out = torch.nn.functional.linear(torch.nn.functional.mish(cond), weight, bias)
         return list(out.split([lin.out_features for lin in linears], dim=-1))
