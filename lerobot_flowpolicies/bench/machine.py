@@ -115,8 +115,9 @@ def machine_label(machine: dict) -> str:
 def git_commit(repo: Path | None = None) -> str:
     """HEAD commit, suffixed '-dirty' when tracked files differ from it (the numbers may not match HEAD).
 
-    Edits under ``docs/`` do not count: the harness regenerates the results pages there after every row,
-    so the next row of the same run would otherwise be marked dirty by its predecessor's report.
+    Edits under ``docs/`` and to the top-level README do not count: the harness regenerates the results
+    pages and the README's headline table after every row, so the next row of the same run would
+    otherwise be marked dirty by its predecessor's report.
 
     'unknown' for an installed package (the row's ``versions`` name its release): the working
     directory's repository, if any, is the user's, not ours.
@@ -129,7 +130,8 @@ def git_commit(repo: Path | None = None) -> str:
             ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "."]
+            + [":(exclude)docs", ":(exclude,top)README.md"],
             cwd=repo,
             capture_output=True,
             text=True,

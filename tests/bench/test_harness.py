@@ -1395,6 +1395,7 @@ def test_a_row_is_dirty_for_edited_code_but_not_for_the_results_pages_the_harnes
 
     (tmp_path / "docs" / "results").mkdir(parents=True)
     (tmp_path / "docs" / "results" / "README.md").write_text("table\n")
+    (tmp_path / "README.md").write_text("headline\n")
     (tmp_path / "model.py").write_text("x = 1\n")
     git("init", "-q")
     git("add", "-A")
@@ -1403,6 +1404,7 @@ def test_a_row_is_dirty_for_edited_code_but_not_for_the_results_pages_the_harnes
     assert re.fullmatch(r"[0-9a-f]{40}", sha)
     (tmp_path / "docs" / "results" / "README.md").write_text("regenerated table\n")
     (tmp_path / "docs" / "results" / "new_row.json").write_text("{}\n")
+    (tmp_path / "README.md").write_text("regenerated headline\n")
     assert git_commit(tmp_path) == sha
     (tmp_path / "model.py").write_text("x = 2\n")
     assert git_commit(tmp_path) == f"{sha}-dirty"
