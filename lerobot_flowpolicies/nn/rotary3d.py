@@ -109,7 +109,7 @@ class RotaryMultiheadAttention(nn.Module):
     # 120-wide GEMMs are call-overhead bound (docs/speed.md). False: one Linear per projection.
     fuse_projections: bool = True
     # Without autograd (inference), the concatenated weights are kept until a weight changes, instead of
-    # being concatenated again in every call (~1 ms of a 3dfa denoising pass on CPU). Same bytes.
+    # being concatenated again in every call. Same bytes; no gain measurable on a 3dfa chunk (docs/speed.md).
     cache_fused_weights: bool = True
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0):
@@ -318,7 +318,7 @@ class RotaryTransformer(nn.Module):
             raise ValueError("num_outputs is for self-attention stacks (is_self=True)")
         if padding_mask is not None and not padding_mask.any():
             # nothing to mask: attention without a mask gives the same bytes, and its CPU kernel is
-            # ~40% faster at the sizes of a 3dfa denoising pass
+            # 12-16% faster at the sizes of a 3dfa denoising pass (quiet microbenchmark, docs/speed.md)
             padding_mask = None
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
