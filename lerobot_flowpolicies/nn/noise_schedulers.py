@@ -2,9 +2,32 @@
 
 from __future__ import annotations
 
+import torch
 from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 
-SCHEDULERS = {"DDIM": DDIMScheduler, "DDPM": DDPMScheduler, "DPMSolver": DPMSolverMultistepScheduler}
+
+class ClippingDPMSolverMultistepScheduler(DPMSolverMultistepScheduler):
+    """DPM-Solver whose dynamic thresholding, as the factory configures it, runs as the plain clip it equals.
+
+    diffusers computes s = clamp(quantile(|x0|, ratio), 1, sample_max_value) per sample and returns
+    clamp(x0, -s, s) / s. With ratio 1 and sample_max_value 1 the quantile is the sample's max |x0|, and s
+    is exactly 1 wherever that max is finite: the result is clamp(x0, -1, 1), bit for bit. A sample holding
+    a NaN or an inf gets a NaN quantile (torch.quantile interpolates inf - inf), so s is NaN and the whole
+    sample comes out NaN, here as in diffusers. The quantile path costs ~0.3 ms a call at batch 1, the clip
+    ~0.04 (docs/speed.md). Any other ratio or sample_max_value takes diffusers' own path.
+    """
+
+    def _threshold_sample(self, sample: torch.Tensor) -> torch.Tensor:
+        if self.config.sample_max_value != 1.0 or self.config.dynamic_thresholding_ratio != 1.0:
+            return super()._threshold_sample(sample)
+        clipped = sample.clamp(-1.0, 1.0)
+        not_finite = ~sample.reshape(sample.shape[0], -1).isfinite().all(dim=1)
+        if not_finite.any():
+            clipped[not_finite] = float("nan")
+        return clipped
+
+
+SCHEDULERS = {"DDIM": DDIMScheduler, "DDPM": DDPMScheduler, "DPMSolver": ClippingDPMSolverMultistepScheduler}
 
 
 def make_noise_scheduler(

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from diffusers import DPMSolverMultistepScheduler
 from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_flowpolicies  # noqa: F401  (registers h3dp)
@@ -370,7 +371,7 @@ def test_default_sizes_match_the_paper():
         and cfg.num_inference_steps == 20
         and cfg.beta_schedule == "squaredcos_cap_v2"
     )
-    assert type(policy.noise_scheduler).__name__ == "DPMSolverMultistepScheduler"
+    assert isinstance(policy.noise_scheduler, DPMSolverMultistepScheduler)
 
 
 @pytest.mark.parametrize(
