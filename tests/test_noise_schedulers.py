@@ -60,7 +60,6 @@ def test_dpmsolver_clip_range_other_than_one_is_refused():
 
 def _diffusers_threshold(scheduler, x):
     """diffusers' own dynamic thresholding (quantile, clamp, divide) on the same scheduler config."""
-
     return DPMSolverMultistepScheduler._threshold_sample(scheduler, x)
 
 
@@ -83,7 +82,6 @@ def test_dpmsolver_clip_is_bit_identical_to_diffusers_thresholding(dtype):
 
 
 def test_dpmsolver_sampling_with_the_clip_matches_diffusers_to_the_bit():
-
     def off_eps(x, t):
         return 0.95 * x
 
